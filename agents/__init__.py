@@ -1,0 +1,1 @@
+"""Processes that take part in the swarm: agent daemon, launcher, monitor."""

@@ -1,0 +1,1 @@
+"""Edges to hardware and simulators: MAVLink, simulated vehicles, Pozyx UWB."""

@@ -1,0 +1,1 @@
+"""Recordings: MCAP recorder, replay and report."""

@@ -1,0 +1,1 @@
+"""fovswarm: the shared library (core, schemas, keys, bus, config, CLI)."""

@@ -1,0 +1,1 @@
+"""Scenario TOML files shipped as package data (loaded by name)."""
