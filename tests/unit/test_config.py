@@ -1,0 +1,139 @@
+"""Scenario loading: the shipped scenarios, and every refusal by its message."""
+
+from __future__ import annotations
+
+import math
+import re
+from pathlib import Path
+
+import pytest
+
+from swarm.config import ConfigError, builtin_scenarios, load_scenario, parse_scenario
+
+PAPER = load_scenario("paper").source_text
+
+
+def _edit(old: str, new: str, text: str = PAPER) -> str:
+    assert old in text, old
+    return text.replace(old, new, 1)
+
+
+def test_builtin_scenarios_listed() -> None:
+    assert {"paper", "paper-noisy"} <= set(builtin_scenarios())
+
+
+def test_paper_matches_math_md() -> None:
+    sc = load_scenario("paper")
+    assert sc.ids == ("uav1", "uav2", "uav3", "uav4")
+    assert sc.leader_indices == (3,)
+    assert sc.edges == ((0, 1), (1, 2), (2, 3))
+    assert sc.start_positions_m().tolist() == [[0, 0], [4.5, 1], [9, -0.5], [13.5, 0]]
+    assert [math.degrees(s.mount_rad) for s in sc.agents[0].sectors] == [0, 90, 180, 270]
+    assert sc.agents[0].sectors[0].beta_rad == pytest.approx(math.pi / 2)
+    assert sc.agents[0].sectors[0].radius_m == 8.0
+    assert (sc.fov.k_fov, sc.fov.kappa, sc.limits.v_max_mps) == (3.0, 1.0, 3.0)
+    assert sc.duration_s == 90.0 and sc.altitude_m == 5.0
+    assert (sc.origin.lat_deg, sc.origin.lon_deg, sc.origin.alt_m) == (37.2296, -80.4139, 600.0)
+    assert (sc.collision.r_c_m, sc.collision.r_h_m, sc.collision.k_c) == (2.0, 0.6, 0.05)
+    assert sc.reference.kind == "cosine" and sc.reference.amplitude_mps == 1.0
+    assert sc.safety.stale_s == 0.5
+    # the forward sector (index 0, mount 0°) holds every edge of the chain at t0
+    assert sc.edge_sectors().tolist() == [0, 0, 0]
+
+
+def test_paper_noisy_models() -> None:
+    sc = load_scenario("paper-noisy")
+    assert sc.noise.sigma_m == 0.1 and sc.noise.dropout == 0.05
+    assert sc.wind.gust_max_mps == 4.5
+    # the velocity loop leaves about 0.5 m/s of the 4.5 m/s gusts
+    assert sc.wind.gust_max_mps * sc.wind.rejection == pytest.approx(0.5, abs=0.01)
+    assert sc.edges == load_scenario("paper").edges
+
+
+def test_load_by_path(tmp_path: Path) -> None:
+    f = tmp_path / "mine.toml"
+    f.write_text(_edit('name = "paper"', 'name = "mine"'))
+    sc = load_scenario(f)
+    assert sc.name == "mine" and sc.path == str(f)
+
+
+def _refused(text: str, *parts: str, force: bool = False) -> ConfigError:
+    with pytest.raises(ConfigError) as info:
+        parse_scenario(text, source="s.toml", force=force)
+    msg = str(info.value)
+    assert msg.startswith("s.toml"), msg
+    for part in parts:
+        assert re.search(part, msg), (part, msg)
+    return info.value
+
+
+def test_malformed_toml() -> None:
+    _refused(PAPER + "\n[[agents]\n", "malformed TOML")
+
+
+def test_unknown_key_with_suggestion() -> None:
+    err = _refused(_edit("v_max_mps = 3.0", "v_max = 3.0"), r"limits\.v_max", "unknown key",
+                   "did you mean 'v_max_mps'")
+    assert err.key == "limits.v_max"
+
+
+def test_unknown_section() -> None:
+    _refused(PAPER + "\n[gains]\nk = 1\n", "gains", "unknown key")
+
+
+def test_wrong_type() -> None:
+    _refused(_edit("v_max_mps = 3.0", 'v_max_mps = "3 m/s"'), r"limits\.v_max_mps",
+             "expected a number")
+    _refused(_edit("enabled = true", "enabled = 1"), r"collision\.enabled", "true or false")
+    _refused(_edit("start_m = [4.5, 1.0]", "start_m = [4.5]"), r"agents\[1\]\.start_m",
+             "list of 2")
+
+
+def test_wrong_unit_key() -> None:
+    # a unit-less key is refused, pointing at the key with its unit
+    _refused(_edit('yaw_deg = 0.0\nsectors = "quad"', 'yaw = 0.0\nsectors = "quad"'),
+             r"agents\[0\]\.yaw", "did you mean 'yaw_deg'")
+
+
+def test_out_of_range() -> None:
+    _refused(_edit("beta_deg = 90.0", "beta_deg = 270.0"), r"sector_sets\.quad\.beta_deg",
+             r"\(0, 180\]")
+    _refused(_edit("radius_m = 8.0", "radius_m = -8.0"), "radius_m", "> 0")
+    _refused(_edit("dropout = 0.0", "dropout = 1.5"), r"noise\.dropout", "probability")
+    _refused(_edit("kappa = 1.0", "kappa = 0.3"), r"fov\.kappa", "0.5")
+    _refused(_edit("r_h_m = 0.6", "r_h_m = 2.5"), r"collision\.r_h_m", "smaller than r_c_m")
+
+
+def test_bad_ids_and_edges() -> None:
+    _refused(_edit('id = "uav1"', 'id = "uav 1"'), r"agents\[0\]\.id")
+    _refused(_edit('id = "uav2"', 'id = "uav1"'), r"agents\[1\]\.id", "duplicate")
+    _refused(_edit('"uav1>uav2"', '"uav1>uav9"'), r"graph\.edges\[0\]", "unknown agent 'uav9'")
+    _refused(_edit('"uav1>uav2"', '"uav1-uav2"'), r"graph\.edges\[0\]", "SENSER>TARGET")
+    _refused(_edit('"uav3>uav4"', '"uav3>uav4", "uav4>uav1"'), "leader 'uav4'")
+    _refused(_edit('sectors = "quad"', 'sectors = "hex"'), "unknown sector set 'hex'")
+
+
+def test_unstable_graph_refused_unless_forced() -> None:
+    # adding 2>1 makes an antiparallel pair: L_E singular, not a forest
+    text = _edit('"uav1>uav2", ', '"uav1>uav2", "uav2>uav1", ')
+    _refused(text, r"graph\.edges", "not stable", "--force")
+    sc = parse_scenario(text, source="s.toml", force=True)
+    assert (1, 0) in sc.edges
+
+
+def test_target_outside_approx_refused_unless_forced() -> None:
+    # uav2 9 m away: outside the 8 m sectors of uav1
+    text = _edit("start_m = [4.5, 1.0]", "start_m = [-3.0, 8.5]")
+    _refused(text, r"graph\.edges", "uav1", "--force")
+    assert parse_scenario(text, source="s.toml", force=True).n == 4
+
+
+def test_missing_required() -> None:
+    _refused(_edit('id = "uav3"\n', ""), r"agents\[2\]\.id", "missing")
+
+
+def test_no_such_file_or_name(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="no such scenario file"):
+        load_scenario(tmp_path / "nope.toml")
+    with pytest.raises(ConfigError, match="no built-in scenario.*paper"):
+        load_scenario("papr")
