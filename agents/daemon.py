@@ -1,0 +1,836 @@
+"""The per-UAV agent daemon: ``swarm agent --id ID --scenario S``.
+
+One process per UAV. It turns its own position samples and its neighbours' poses into
+velocity commands with the FOV control law (:class:`swarm.control.AgentController`), and
+keeps itself safe when data goes missing.
+
+Data flow (keys from :mod:`swarm.keys`; ``<me>`` is ``--id``)::
+
+    swarm/<s>/<me>/uwb     Uwb           own raw position     (--position-source uwb)
+    swarm/<s>/<me>/state   VehicleState  own bridge: yaw, and with --position-source mavlink
+                                         the position (scenario_pos_m)
+    swarm/<s>/<j>/pose     Pose          every other agent of the scenario (see below)
+    swarm/<s>/ctl          Control       start / hold / resume / land / emergency_stop
+      -> swarm/<s>/<me>/cmd     VelocityCmd   every step (and zero holds by timer)
+      -> swarm/<s>/<me>/pose    Pose          every step (filtered position, velocity)
+      -> swarm/<s>/<me>/status  AgentStatus   ~5 Hz
+      -> swarm/<s>/<me>/alive   liveliness token while running
+
+Structure: :class:`AgentCore` is the whole state machine and is pure (no zenoh, no clocks,
+no threads): every event carries the receiver's monotonic arrival time ``mono_ns`` and
+the wall-clock time ``wall_ns`` to stamp outgoing messages with. :func:`run_agent` is the
+thin zenoh shell: bus callbacks only timestamp and enqueue (``queue.SimpleQueue``) and one
+named worker thread owns the core, so there are no locks.
+
+Rules the core implements (documented here once; tests in tests/unit/test_daemon_logic.py):
+
+- **One step per own sample.** Each own position sample (``Uwb.pos_m`` or
+  ``VehicleState.scenario_pos_m``) runs exactly one ``AgentController.step`` with the
+  latest fresh neighbour poses, then a ``cmd`` (``src_t_ns`` = the sample's ``t_ns``,
+  ``nbr_seq`` = seq of each neighbour pose used) and a ``pose`` (``src_t_ns`` likewise)
+  are published, the ``cmd`` first. A sample whose ``t_ns`` is not newer than the last
+  stepped one (replayed / reordered), whose ``agent`` field is not this agent, or whose
+  position is implausible (``|x| > 1e5 m``) is dropped and counted as invalid on its key.
+- **Neighbours.** The out-neighbours of the sensing graph are required; with collision
+  avoidance enabled every other agent of the scenario is a collision candidate (the
+  simplest correct choice: anybody may come within R_c), so the daemon subscribes the
+  ``pose`` of all other agents then, and only of its out-neighbours otherwise.
+- **Staleness** is measured on this process's monotonic clock from the *arrival* of a
+  sample (UAV clocks differ; sender ``t_ns`` is for tracing only): a neighbour pose is
+  stale when, at the arrival of the own sample being stepped, it arrived more than
+  ``stale_s`` earlier. A stale or missing out-neighbour -> HOLD (reason names it);
+  stale collision candidates are left out of the step (their old position is wrong).
+  When fresh data returns the agent resumes by itself.
+- **Own position stale.** When no own sample has arrived for ``stale_s`` (or none ever),
+  the worker's timer publishes zero ``cmd``s at ``hold_rate_hz`` (10 Hz) so the bridge
+  sees the hold; these timer commands carry ``src_t_ns = 0`` and an empty ``nbr_seq``
+  (they are not control steps; ``replay --verify`` skips them).
+- **Idle before start.** Until a ``start`` Control arrives *every* agent, leader and
+  followers alike, is idle: the filter runs and poses are published (so neighbours have
+  data at start), commands are zero with ``mode = "idle"``. ``mode == "idle"`` in a cmd
+  means exactly "not started"; a hold reason that applies already is given in ``reason``.
+- **Controls** addressed to this agent or to ``*``: ``start`` (once; later starts are
+  ignored), ``hold`` and ``land`` latch a hold until ``resume`` (the bridge carries out
+  the landing; the agent stops commanding), ``emergency_stop`` latches (status mode
+  ``estop``) until an explicit ``resume``. ``resume`` clears hold, land and estop but not
+  the start. Precedence of hold reasons: emergency_stop > ctl hold/land > own position >
+  neighbours.
+- **Leader reference time** is reconstructible from recorded data: the first own sample
+  stepped after the ``start`` Control is the reference origin, ``t_ref_s = (t_ns −
+  t0_ns) / 1e9`` with both from the samples' own clock. ``t0_ns`` is the ``src_t_ns`` of
+  the agent's first ``cmd`` with ``mode != "idle"`` and ``src_t_ns != 0`` (after start a
+  stepped cmd is never idle); it is also reported in the log line at start.
+- **Yaw.** Sectors turn with the yaw in the latest own ``VehicleState`` that reports one
+  (``yaw_rad`` not None), else with the scenario's. When a reported yaw was used, the
+  step's ``cmd.nbr_seq`` also holds this agent's own id -> the seq of that VehicleState
+  (compatible use of the field, so replay can rebuild the yaw). Status flags
+  ``yaw_mismatch`` when it differs from the scenario's by more than
+  ``safety.yaw_tolerance_rad``.
+- **Bad input never kills the daemon.** The bus drops and counts payloads that fail
+  validation; the core adds its own semantic drops; an exception while handling one
+  event is logged (at most once a second) and counted on that event's key.
+  ``AgentStatus.invalid`` is the sum per key.
+- **Shutdown** (SIGINT/SIGTERM): a final zero ``cmd`` (reason ``shutdown``) and status,
+  the liveliness token undeclared, the session closed, exit code 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import queue
+import signal
+import sys
+import threading
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from swarm import keys
+from swarm.messages import AgentStatus, Control, LinkStatus, Pose, Uwb, VehicleState, VelocityCmd
+
+__all__ = [
+    "AgentCore",
+    "CoreConfig",
+    "StepOutput",
+    "build_controller",
+    "core_config",
+    "main",
+    "run_agent",
+]
+
+log = logging.getLogger("swarm.agent")
+
+#: Positions beyond this (m, any axis) are taken as garbage, not as a place to fly to.
+PLAUSIBLE_POS_M = 1.0e5
+#: Barrier energies in status are clamped to this (the wire needs finite numbers).
+ENERGY_CLAMP = 1.0e12
+#: Reason strings (stable: tests, monitor and replay read them).
+REASON_ESTOP = "emergency_stop"
+REASON_CTL_HOLD = "ctl hold"
+REASON_CTL_LAND = "ctl land"
+REASON_SHUTDOWN = "shutdown"
+
+
+def _wrap_rad(a: float) -> float:
+    """Angle wrapped into [-pi, pi)."""
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+@dataclass(frozen=True)
+class CoreConfig:
+    """Everything :class:`AgentCore` needs besides the controller.
+
+    out_targets: ids of the out-neighbours in the controller's out-edge order; sectors:
+    the sector index of each out-edge (same order). collision_ids: other agents whose
+    pose is used for collision avoidance (empty when collision is disabled);
+    attraction_ids: targets of the optional attraction term (their pose is needed too).
+    """
+
+    agent_id: str
+    swarm: str
+    role: str
+    out_targets: tuple[str, ...]
+    sectors: tuple[int, ...]
+    collision_ids: tuple[str, ...]
+    scenario_yaw_rad: float
+    yaw_tolerance_rad: float
+    attraction_ids: tuple[str, ...] = ()
+    stale_s: float = 0.5
+    position_source: str = "uwb"  # "uwb" | "mavlink"
+    hold_rate_hz: float = 10.0
+    status_hz: float = 5.0
+    altitude_m: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.position_source not in ("uwb", "mavlink"):
+            raise ValueError(
+                f"position_source must be 'uwb' or 'mavlink', got {self.position_source!r}"
+            )
+        for name in ("stale_s", "hold_rate_hz", "status_hz"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+        if len(self.sectors) != len(self.out_targets):
+            raise ValueError("sectors must give one sector index per out-target")
+
+    @property
+    def subscribed_ids(self) -> tuple[str, ...]:
+        """Agents whose pose this agent subscribes: out-neighbours then collision candidates."""
+        seen = dict.fromkeys(self.out_targets)
+        seen.update(dict.fromkeys(self.attraction_ids))
+        seen.update(dict.fromkeys(self.collision_ids))
+        seen.pop(self.agent_id, None)
+        return tuple(seen)
+
+
+@dataclass(frozen=True)
+class StepOutput:
+    """What one control step publishes, in this order: cmd, then pose."""
+
+    cmd: VelocityCmd
+    pose: Pose
+
+
+@dataclass
+class _Nbr:
+    pos_m: tuple[float, float]
+    seq: int
+    arrival_mono_ns: int
+
+
+@dataclass
+class _Counters:
+    cmd: int = 0
+    pose: int = 0
+    status: int = 0
+
+
+@dataclass
+class AgentCore:
+    """The agent's state machine; pure and single-threaded (see the module docstring).
+
+    ``controller`` is an :class:`swarm.control.AgentController` (or anything with its
+    ``step`` signature). All times are integers in ns: ``mono_ns`` on this process's
+    monotonic clock (arrival), ``wall_ns`` the epoch clock used to stamp messages, and
+    sample ``t_ns`` on the sender's clock.
+    """
+
+    config: CoreConfig
+    controller: Any
+    started: bool = False
+    start_t0_ns: int | None = None
+    hold_ctl: str | None = None
+    estop: bool = False
+    yaw_rad: float = 0.0
+    yaw_state_seq: int | None = None
+    invalid: dict[str, int] = field(default_factory=dict)
+    _nbrs: dict[str, _Nbr] = field(default_factory=dict)
+    _seq: _Counters = field(default_factory=_Counters)
+    _last_t_ns: int | None = None
+    _last_own_mono_ns: int | None = None
+    _boot_mono_ns: int | None = None
+    _next_hold_mono_ns: int = 0
+    _next_status_mono_ns: int = 0
+    _steps_since_status: int = 0
+    _last_status_mono_ns: int | None = None
+    _last_mode: str = "idle"
+    _last_reason: str = ""
+    _last_result: Any = None
+    _last_z_m: float = 0.0
+
+    def __post_init__(self) -> None:
+        self.yaw_rad = float(self.config.scenario_yaw_rad)
+        self._last_z_m = float(self.config.altitude_m)
+        self._stale_ns = round(self.config.stale_s * 1e9)
+        self._hold_period_ns = round(1e9 / self.config.hold_rate_hz)
+        self._status_period_ns = round(1e9 / self.config.status_hz)
+        self._subscribed = frozenset(self.config.subscribed_ids)
+        self._own_uwb_key = keys.agent_key(self.config.swarm, self.config.agent_id, "uwb")
+        self._own_state_key = keys.agent_key(self.config.swarm, self.config.agent_id, "state")
+
+    # ----------------------------------------------------------------- bookkeeping
+
+    def count_invalid(self, key: str, n: int = 1) -> None:
+        """Count ``n`` dropped payloads on ``key`` (reported in AgentStatus.invalid)."""
+        self.invalid[key] = self.invalid.get(key, 0) + n
+
+    def boot(self, mono_ns: int) -> None:
+        """Mark the start of the process (the own-stale timer runs from here)."""
+        self._boot_mono_ns = mono_ns
+        self._next_hold_mono_ns = mono_ns + self._stale_ns
+        self._next_status_mono_ns = mono_ns
+        self._last_status_mono_ns = mono_ns
+
+    # ----------------------------------------------------------------- events
+
+    def on_uwb(self, key: str, msg: Uwb, mono_ns: int, wall_ns: int) -> StepOutput | None:
+        """An own ``Uwb`` sample arrived: step (``--position-source uwb``), else ignore."""
+        if self.config.position_source != "uwb":
+            return None
+        if msg.agent != self.config.agent_id:
+            self.count_invalid(key)
+            log.debug("%s: Uwb.agent %r is not this agent", key, msg.agent)
+            return None
+        return self._own_sample(key, msg.pos_m, msg.t_ns, mono_ns, wall_ns)
+
+    def on_state(
+        self, key: str, msg: VehicleState, mono_ns: int, wall_ns: int
+    ) -> StepOutput | None:
+        """Own bridge's ``VehicleState``: take its yaw; with mavlink source also step."""
+        if msg.agent != self.config.agent_id:
+            self.count_invalid(key)
+            return None
+        if msg.yaw_rad is not None:
+            self.yaw_rad = float(msg.yaw_rad)
+            self.yaw_state_seq = int(msg.seq)
+        if self.config.position_source == "mavlink" and msg.scenario_pos_m is not None:
+            return self._own_sample(key, msg.scenario_pos_m, msg.t_ns, mono_ns, wall_ns)
+        return None
+
+    def on_pose(self, key: str, msg: Pose, mono_ns: int) -> None:
+        """A neighbour's ``Pose`` arrived: remember it with its arrival time."""
+        sender = keys.parse_key(key).agent
+        if sender != msg.agent or sender not in self._subscribed:
+            self.count_invalid(key)
+            return
+        x, y = float(msg.pos_m[0]), float(msg.pos_m[1])
+        if abs(x) > PLAUSIBLE_POS_M or abs(y) > PLAUSIBLE_POS_M:
+            self.count_invalid(key)
+            return
+        self._nbrs[sender] = _Nbr((x, y), int(msg.seq), mono_ns)
+
+    def on_control(self, key: str, msg: Control, mono_ns: int) -> None:
+        """A ground ``Control``; ignored unless addressed to this agent or ``*``."""
+        if msg.target not in ("*", self.config.agent_id):
+            return
+        action = msg.action
+        if action == "start":
+            if not self.started:
+                self.started = True
+                log.info("start from %s", msg.issuer)
+        elif action == "hold":
+            self.hold_ctl = REASON_CTL_HOLD
+        elif action == "land":
+            self.hold_ctl = REASON_CTL_LAND
+        elif action == "emergency_stop":
+            if not self.estop:
+                log.warning("emergency stop from %s (latched until resume)", msg.issuer)
+            self.estop = True
+        elif action == "resume":
+            self.hold_ctl = None
+            self.estop = False
+
+    # ----------------------------------------------------------------- the step
+
+    def _latched_reason(self) -> str | None:
+        if self.estop:
+            return REASON_ESTOP
+        return self.hold_ctl
+
+    def _own_sample(
+        self, key: str, pos_m: Sequence[float], t_ns: int, mono_ns: int, wall_ns: int
+    ) -> StepOutput | None:
+        x, y, z = float(pos_m[0]), float(pos_m[1]), float(pos_m[2])
+        if abs(x) > PLAUSIBLE_POS_M or abs(y) > PLAUSIBLE_POS_M or abs(z) > PLAUSIBLE_POS_M:
+            self.count_invalid(key)
+            return None
+        if self._last_t_ns is not None and t_ns <= self._last_t_ns:
+            self.count_invalid(key)  # replayed or reordered: the filter needs time to advance
+            return None
+        cfg = self.config
+
+        # Neighbours: fresh ones are used; a stale/missing out-neighbour means HOLD.
+        nbr_m: dict[str, Any] = {}
+        nbr_seq: dict[str, int] = {}
+        problems: list[str] = []
+        for j in cfg.subscribed_ids:
+            nb = self._nbrs.get(j)
+            if nb is not None:
+                age_ns = mono_ns - nb.arrival_mono_ns
+                if age_ns <= self._stale_ns:
+                    nbr_m[j] = nb.pos_m
+                    nbr_seq[j] = nb.seq
+                    continue
+                if j in cfg.out_targets:
+                    problems.append(f"neighbour {j} stale ({age_ns / 1e9:.2f} s)")
+            elif j in cfg.out_targets:
+                problems.append(f"neighbour {j} missing")
+        reason = self._latched_reason()
+        if reason is None and problems:
+            reason = "; ".join(problems)
+
+        if self.started and self.start_t0_ns is None:
+            self.start_t0_ns = t_ns
+            log.info("reference origin t0_ns=%d (first own sample after start)", t_ns)
+        t_ref_s = (t_ns - self.start_t0_ns) / 1e9 if self.start_t0_ns is not None else 0.0
+        if self.yaw_state_seq is not None:
+            nbr_seq[cfg.agent_id] = self.yaw_state_seq
+
+        result = self.controller.step(
+            t_ns=t_ns,
+            own_pos_m=(x, y),
+            neighbours_m=nbr_m,
+            yaw_rad=self.yaw_rad,
+            started=self.started,
+            hold_reason=reason,
+            t_ref_s=t_ref_s,
+        )
+        self._last_t_ns = t_ns
+        self._last_own_mono_ns = mono_ns
+        self._next_hold_mono_ns = mono_ns + self._stale_ns
+        self._last_z_m = z
+        self._last_result = result
+        self._steps_since_status += 1
+        mode = str(result.mode)
+        out_reason = str(result.reason)
+        if mode == "idle" and reason:
+            out_reason = f"{out_reason}; {reason}"  # say what would hold it once started
+        self._last_mode, self._last_reason = mode, out_reason
+
+        ux, uy = float(result.cmd_mps[0]), float(result.cmd_mps[1])
+        cmd = VelocityCmd(
+            agent=cfg.agent_id,
+            t_ns=wall_ns,
+            seq=self._seq.cmd,
+            vel_mps=(ux, uy, 0.0),
+            yaw_rate_radps=0.0,
+            mode=mode,
+            reason=out_reason,
+            src_t_ns=t_ns,
+            nbr_seq=nbr_seq,
+        )
+        self._seq.cmd += 1
+        fp, fv = result.filtered_pos_m, result.vel_est_mps
+        pose = Pose(
+            agent=cfg.agent_id,
+            t_ns=wall_ns,
+            seq=self._seq.pose,
+            pos_m=(float(fp[0]), float(fp[1]), z),
+            vel_mps=(float(fv[0]), float(fv[1]), 0.0),
+            src_t_ns=t_ns,
+        )
+        self._seq.pose += 1
+        return StepOutput(cmd=cmd, pose=pose)
+
+    # ----------------------------------------------------------------- timers
+
+    def own_stale(self, mono_ns: int) -> bool:
+        """True when no own sample has arrived within ``stale_s`` (or none at all)."""
+        last = self._last_own_mono_ns
+        return last is None or mono_ns - last > self._stale_ns
+
+    def _own_stale_reason(self, mono_ns: int) -> str:
+        if self._last_own_mono_ns is None:
+            return "no own position"
+        return f"own position stale ({(mono_ns - self._last_own_mono_ns) / 1e9:.2f} s)"
+
+    def zero_cmd(self, wall_ns: int, reason: str) -> VelocityCmd:
+        """A zero command that is not a control step (``src_t_ns = 0``)."""
+        cmd = VelocityCmd(
+            agent=self.config.agent_id,
+            t_ns=wall_ns,
+            seq=self._seq.cmd,
+            vel_mps=(0.0, 0.0, 0.0),
+            yaw_rate_radps=0.0,
+            mode="hold" if self.started else "idle",
+            reason=reason,
+            src_t_ns=0,
+            nbr_seq={},
+        )
+        self._seq.cmd += 1
+        return cmd
+
+    def tick(self, mono_ns: int, wall_ns: int) -> VelocityCmd | None:
+        """Timer: a zero HOLD cmd at ``hold_rate_hz`` while the own position is stale."""
+        if mono_ns < self._next_hold_mono_ns or not self.own_stale(mono_ns):
+            return None
+        self._next_hold_mono_ns = mono_ns + self._hold_period_ns
+        reason = self._latched_reason() or self._own_stale_reason(mono_ns)
+        cmd = self.zero_cmd(wall_ns, reason)
+        self._last_mode, self._last_reason = cmd.mode, reason
+        self._last_result = None  # links unknown without own position
+        return cmd
+
+    def status_due(self, mono_ns: int) -> bool:
+        return mono_ns >= self._next_status_mono_ns
+
+    def next_deadline_ns(self, mono_ns: int) -> int:
+        """Monotonic time of the next timer event (hold cmd or status)."""
+        nxt = self._next_status_mono_ns
+        if self.own_stale(mono_ns) or self._last_own_mono_ns is None:
+            nxt = min(nxt, self._next_hold_mono_ns)
+        else:
+            nxt = min(nxt, self._last_own_mono_ns + self._stale_ns + 1)
+        return nxt
+
+    def yaw_mismatch(self) -> bool:
+        d = abs(_wrap_rad(self.yaw_rad - self.config.scenario_yaw_rad))
+        return d > self.config.yaw_tolerance_rad
+
+    def status(
+        self, mono_ns: int, wall_ns: int, bus_invalid: Mapping[str, int] | None = None
+    ) -> AgentStatus:
+        """The ``AgentStatus`` now; resets the loop-rate window."""
+        self._next_status_mono_ns = mono_ns + self._status_period_ns
+        last = self._last_status_mono_ns
+        elapsed_ns = 0 if last is None else mono_ns - last
+        loop_hz = self._steps_since_status * 1e9 / elapsed_ns if elapsed_ns > 0 else 0.0
+        self._steps_since_status = 0
+        self._last_status_mono_ns = mono_ns
+        invalid = dict(self.invalid)
+        for k, v in (bus_invalid or {}).items():
+            invalid[k] = invalid.get(k, 0) + int(v)
+        mode = "estop" if self.estop else self._last_mode
+        msg = AgentStatus(
+            agent=self.config.agent_id,
+            t_ns=wall_ns,
+            seq=self._seq.status,
+            mode=mode,
+            hold_reason=self._last_reason if mode != "track" else "",
+            links=self._links(),
+            loop_hz=loop_hz,
+            invalid=invalid,
+            yaw_rad=self.yaw_rad,
+            yaw_mismatch=self.yaw_mismatch(),
+        )
+        self._seq.status += 1
+        return msg
+
+    def _links(self) -> tuple[LinkStatus, ...]:
+        res = self._last_result
+        if res is None:
+            return ()
+        out = []
+        for k, target in enumerate(self.config.out_targets):
+            margins = [float(v) for v in res.margins_m[k]]
+            if not all(math.isfinite(v) for v in margins):
+                continue  # no data for this link in the last step
+            energy = float(res.energy[k])
+            energy = ENERGY_CLAMP if not math.isfinite(energy) else min(energy, ENERGY_CLAMP)
+            out.append(
+                LinkStatus(
+                    target=target,
+                    sector=int(self.config.sectors[k]),
+                    margins_m=(margins[0], margins[1], margins[2], margins[3]),
+                    inside_sector=bool(res.inside_sector[k]),
+                    inside_approx=bool(res.inside_approx[k]),
+                    in_collision=bool(res.in_collision[k]),
+                    energy=energy,
+                )
+            )
+        return tuple(out)
+
+    def handle(
+        self, kind: str, key: str, msg: Any, mono_ns: int, wall_ns: int
+    ) -> StepOutput | None:
+        """Dispatch one bus event by the subscription ``kind`` it came from."""
+        if kind == "uwb":
+            return self.on_uwb(key, msg, mono_ns, wall_ns)
+        if kind == "state":
+            return self.on_state(key, msg, mono_ns, wall_ns)
+        if kind == "pose":
+            self.on_pose(key, msg, mono_ns)
+            return None
+        if kind == "ctl":
+            self.on_control(key, msg, mono_ns)
+            return None
+        raise ValueError(f"unknown event kind {kind!r}")
+
+
+# --------------------------------------------------------------------- construction
+
+
+def build_controller(scenario: Any, agent_id: str) -> Any:
+    """The :class:`swarm.control.AgentController` of ``agent_id`` in ``scenario``.
+
+    Out-edges in the scenario's edge order with the sector assigned at t₀
+    (``scenario.edge_sectors()``), the leader's reference from ``scenario.reference``
+    (cosine: ω = 2π/period_s), attraction gains by target id. The daemon and
+    ``swarm replay --verify`` must build it the same way: use this function.
+    """
+    from swarm import control
+
+    i = scenario.agent_index(agent_id)
+    agent = scenario.agents[i]
+    geoms = scenario.sector_geoms()
+    sectors = scenario.edge_sectors()
+    out_edges = []
+    for k, (a, j) in enumerate(scenario.edges):
+        if a != i:
+            continue
+        sec = int(sectors[k])
+        g = geoms[i][sec]
+        out_edges.append(
+            control.OutEdge(
+                target=scenario.agents[j].id,
+                offsets_sector_m=g.vp.offsets_m,
+                radii_m=g.vp.radii_m,
+                mount_rad=g.mount_rad,
+                beta_rad=agent.sectors[sec].beta_rad,
+            )
+        )
+    reference = None
+    if agent.role == "leader":
+        ref = scenario.reference
+        if ref.kind == "cosine":
+            reference = control.Reference.cosine(
+                ref.amplitude_mps, 2.0 * math.pi / ref.period_s, tuple(ref.axis)
+            )
+        elif ref.kind == "constant":
+            reference = control.Reference.constant(tuple(ref.vel_mps))
+        else:
+            reference = control.Reference.waypoints(ref.waypoints_m, ref.speed_mps)
+    attraction = {
+        scenario.agents[att.target].id: att.k for att in scenario.attraction if att.source == i
+    }
+    return control.AgentController(
+        agent_id=agent_id,
+        out_edges=out_edges,
+        params=scenario.control_params(),
+        role=agent.role,
+        reference=reference,
+        filter_tau_s=scenario.filter_tau_s,
+        attraction=attraction,
+        yaw_rad=agent.yaw_rad,
+    )
+
+
+def core_config(
+    scenario: Any,
+    agent_id: str,
+    *,
+    position_source: str = "uwb",
+    stale_s: float | None = None,
+    status_hz: float = 5.0,
+) -> CoreConfig:
+    """The :class:`CoreConfig` of ``agent_id`` in ``scenario`` (stale_s None: the scenario's)."""
+    i = scenario.agent_index(agent_id)
+    agent = scenario.agents[i]
+    sectors = scenario.edge_sectors()
+    out = [
+        (scenario.agents[j].id, int(sectors[k]))
+        for k, (a, j) in enumerate(scenario.edges)
+        if a == i
+    ]
+    others = tuple(a.id for a in scenario.agents if a.id != agent_id)
+    return CoreConfig(
+        agent_id=agent_id,
+        swarm=scenario.swarm,
+        role=agent.role,
+        out_targets=tuple(t for t, _ in out),
+        sectors=tuple(s for _, s in out),
+        collision_ids=others if scenario.collision.enabled else (),
+        scenario_yaw_rad=agent.yaw_rad,
+        attraction_ids=tuple(
+            scenario.agents[att.target].id for att in scenario.attraction if att.source == i
+        ),
+        yaw_tolerance_rad=scenario.safety.yaw_tolerance_rad,
+        stale_s=scenario.safety.stale_s if stale_s is None else stale_s,
+        position_source=position_source,
+        status_hz=status_hz,
+        altitude_m=scenario.altitude_m,
+    )
+
+
+# --------------------------------------------------------------------- the zenoh shell
+
+_STOP = object()
+
+
+class _RateLimitedLog:
+    """Log at most once a second per key (bad input must not flood the log)."""
+
+    def __init__(self) -> None:
+        self._last: dict[str, float] = {}
+
+    def warning(self, key: str, text: str, *args: Any) -> None:
+        now = time.monotonic()
+        if now - self._last.get(key, -1e9) >= 1.0:
+            self._last[key] = now
+            log.warning(text, *args)
+
+
+def run_agent(
+    scenario: Any,
+    agent_id: str,
+    bus_options: Any,
+    *,
+    position_source: str = "uwb",
+    stale_s: float | None = None,
+    status_hz: float = 5.0,
+    stop: threading.Event | None = None,
+    ready: Any = None,
+) -> int:
+    """Run the agent until ``stop`` is set; returns the exit code (0 on a clean stop).
+
+    Opens the bus, subscribes (own uwb/state, the neighbours' pose, ctl), declares the
+    liveliness token, calls ``ready()`` and runs the worker thread. On stop: a final zero
+    cmd and status, the token dropped, the session closed.
+    """
+    from swarm import bus as busmod
+
+    cfg = core_config(
+        scenario, agent_id, position_source=position_source, stale_s=stale_s, status_hz=status_hz
+    )
+    core = AgentCore(config=cfg, controller=build_controller(scenario, agent_id))
+    stop = stop or threading.Event()
+    q: queue.SimpleQueue[Any] = queue.SimpleQueue()
+    sw = cfg.swarm
+    mono = time.monotonic_ns
+
+    def enqueue(kind: str) -> Any:
+        put = q.put
+
+        def cb(key: str, msg: Any) -> None:
+            put((kind, key, msg, mono()))  # only timestamp and hand over: the worker owns state
+
+        return cb
+
+    with busmod.Bus.open(bus_options) as bus:
+        # cmd and pose are reliable (the bridge and replay must get every one); status is
+        # latest-wins and may drop under congestion.
+        pub_cmd = bus.publisher(keys.agent_key(sw, agent_id, "cmd"), reliable=True)
+        pub_pose = bus.publisher(keys.agent_key(sw, agent_id, "pose"), reliable=True)
+        pub_status = bus.publisher(keys.agent_key(sw, agent_id, "status"), reliable=False)
+        subs = [
+            bus.subscribe(keys.agent_key(sw, agent_id, "state"), VehicleState, enqueue("state")),
+            bus.subscribe(keys.ctl_key(sw), Control, enqueue("ctl")),
+        ]
+        if position_source == "uwb":
+            subs.append(bus.subscribe(keys.agent_key(sw, agent_id, "uwb"), Uwb, enqueue("uwb")))
+        for j in cfg.subscribed_ids:
+            subs.append(bus.subscribe(keys.agent_key(sw, j, "pose"), Pose, enqueue("pose")))
+        token = bus.liveliness_token(keys.alive_key(sw, agent_id))
+        errors = _RateLimitedLog()
+
+        def publish_status() -> None:
+            pub_status.put(core.status(mono(), time.time_ns(), bus.invalid_counts()))
+
+        def worker() -> None:
+            core.boot(mono())
+            while True:
+                now = mono()
+                timeout_s = max(0.0, (core.next_deadline_ns(now) - now) / 1e9)
+                try:
+                    item = q.get(timeout=timeout_s)
+                except queue.Empty:
+                    item = None
+                if item is _STOP:
+                    break
+                if item is not None:
+                    kind, key, msg, arrival_ns = item
+                    try:
+                        out = core.handle(kind, key, msg, arrival_ns, time.time_ns())
+                        if out is not None:
+                            pub_cmd.put(out.cmd)  # the command first: it is what is waited on
+                            pub_pose.put(out.pose)
+                    except Exception as exc:
+                        core.count_invalid(key)
+                        errors.warning(key, "%s: dropped an event that failed: %r", key, exc)
+                now = mono()
+                try:
+                    cmd = core.tick(now, time.time_ns())
+                    if cmd is not None:
+                        pub_cmd.put(cmd)
+                    if core.status_due(now):
+                        publish_status()
+                except Exception as exc:
+                    errors.warning("timer", "timer step failed: %r", exc)
+            # Shutdown: a final zero command and a status the ground can see.
+            try:
+                pub_cmd.put(core.zero_cmd(time.time_ns(), REASON_SHUTDOWN))
+                core._last_mode = "hold" if core.started else "idle"
+                core._last_reason = REASON_SHUTDOWN
+                core._last_result = None
+                publish_status()
+            except Exception as exc:
+                log.error("final command failed: %r", exc)
+
+        thread = threading.Thread(target=worker, name=f"agent-{agent_id}-worker", daemon=True)
+        thread.start()
+        if ready is not None:
+            ready()
+        try:
+            while not stop.wait(0.5):
+                if not thread.is_alive():
+                    log.error("worker thread ended unexpectedly")
+                    return 1
+        finally:
+            q.put(_STOP)
+            thread.join(timeout=1.5)
+            for sub in subs:
+                _undeclare(sub)
+            _undeclare(token)
+    return 0
+
+
+def _undeclare(handle: Any) -> None:
+    fn = getattr(handle, "undeclare", None)
+    if fn is not None:
+        try:
+            fn()
+        except Exception as exc:
+            log.debug("undeclare failed: %r", exc)
+
+
+def _parser() -> argparse.ArgumentParser:
+    from swarm import bus as busmod
+
+    p = argparse.ArgumentParser(
+        prog="swarm agent",
+        description="Per-UAV agent daemon: own position and neighbours' poses in, "
+        "FOV velocity commands out.",
+    )
+    p.add_argument("--id", required=True, help="this agent's id (as in the scenario)")
+    p.add_argument("--scenario", required=True, help="built-in scenario name or TOML path")
+    p.add_argument(
+        "--position-source",
+        choices=("uwb", "mavlink"),
+        default="uwb",
+        help="own position from the uwb key, or scenario_pos_m of the bridge's state (default uwb)",
+    )
+    p.add_argument(
+        "--stale",
+        type=float,
+        default=None,
+        metavar="S",
+        help="age (s) after which data is stale (default: the scenario's safety.stale_s)",
+    )
+    p.add_argument("--status-hz", type=float, default=5.0, help="status rate (default 5 Hz)")
+    p.add_argument("--force", action="store_true", help="load a scenario that fails its checks")
+    p.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
+    busmod.add_bus_arguments(p)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``swarm agent``: run one agent daemon until SIGINT/SIGTERM (exit code 0)."""
+    from swarm import bus as busmod
+    from swarm.config import ConfigError, load_scenario
+
+    args = _parser().parse_args(argv)
+    logging.basicConfig(
+        level=getattr(logging, str(args.log_level).upper(), logging.WARNING),
+        format="%(asctime)s %(name)s[" + args.id + "] %(levelname)s %(message)s",
+        stream=sys.stderr,
+    )
+    try:
+        scenario = load_scenario(args.scenario, force=args.force)
+        scenario.agent_index(args.id)
+        if args.stale is not None and not (math.isfinite(args.stale) and args.stale > 0):
+            raise ValueError(f"--stale must be a number of seconds > 0, got {args.stale}")
+        if not (math.isfinite(args.status_hz) and args.status_hz > 0):
+            raise ValueError(f"--status-hz must be > 0, got {args.status_hz}")
+        opts = busmod.options_from_args(args)
+    except (ConfigError, KeyError, ValueError) as exc:
+        print(f"swarm agent: {exc}", file=sys.stderr)
+        return 2
+
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: Any) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+
+    def ready() -> None:
+        print(f"ready agent {args.id} swarm {scenario.swarm}", flush=True)
+
+    return run_agent(
+        scenario,
+        args.id,
+        opts,
+        position_source=args.position_source,
+        stale_s=args.stale,
+        status_hz=args.status_hz,
+        stop=stop,
+        ready=ready,
+    )
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

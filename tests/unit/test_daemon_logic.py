@@ -1,0 +1,354 @@
+"""The agent daemon's pure state machine (agents.daemon.AgentCore), without zenoh.
+
+Times are injected: ``mono`` is the receiver's monotonic arrival time, sample ``t_ns`` the
+sender's clock (deliberately offset from ``mono`` so that a mix-up shows).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from agents.daemon import (
+    REASON_CTL_HOLD,
+    REASON_CTL_LAND,
+    REASON_ESTOP,
+    AgentCore,
+    build_controller,
+    core_config,
+)
+from swarm import keys
+from swarm.config import load_scenario
+from swarm.messages import Control, Pose, Uwb, VehicleState, decode, encode
+
+MS = 1_000_000
+S = 1_000_000_000
+T_OFFSET = 1_700_000_000 * S  # sender epoch clock; differs from the receiver's monotonic one
+SW = "paper"
+
+
+@pytest.fixture(scope="module")
+def scenario():
+    return load_scenario("paper")
+
+
+def make_core(scenario, agent_id, **kw):
+    cfg = core_config(scenario, agent_id, **kw)
+    return AgentCore(config=cfg, controller=build_controller(scenario, agent_id))
+
+
+def uwb(agent, seq, t_ns, x, y):
+    return Uwb(agent=agent, t_ns=t_ns, seq=seq, pos_m=(x, y, 5.0), err_m=0.05)
+
+
+def pose(agent, seq, x, y):
+    return Pose(
+        agent=agent, t_ns=T_OFFSET, seq=seq, pos_m=(x, y, 5.0), vel_mps=(0.0, 0.0, 0.0), src_t_ns=1
+    )
+
+
+def ctl(action, target="*", seq=0):
+    return Control(issuer="ground", t_ns=T_OFFSET, seq=seq, action=action, target=target)
+
+
+def key(agent, kind):
+    return keys.agent_key(SW, agent, kind)
+
+
+CTL = keys.ctl_key(SW)
+
+
+def own(core, seq, mono, x, y, *, t_ns=None):
+    """Feed an own uwb sample arriving at ``mono``; sender time T_OFFSET + mono by default."""
+    t = T_OFFSET + mono if t_ns is None else t_ns
+    a = core.config.agent_id
+    return core.handle("uwb", key(a, "uwb"), uwb(a, seq, t, x, y), mono, T_OFFSET + mono + 7)
+
+
+def nbr(core, agent, seq, mono, xy):
+    core.handle("pose", key(agent, "pose"), pose(agent, seq, *xy), mono, 0)
+
+
+def feed_all_neighbours(core, scenario, mono, seq=0):
+    for a in scenario.agents:
+        if a.id != core.config.agent_id:
+            nbr(core, a.id, seq, mono, a.start_pos_m)
+
+
+def test_idle_before_start_filters_and_publishes_pose(scenario):
+    core = make_core(scenario, "uav2")
+    core.boot(0)
+    feed_all_neighbours(core, scenario, 0)
+    out = own(core, 0, 10 * MS, 4.5, 1.0)
+    assert out.cmd.mode == "idle" and out.cmd.vel_mps == (0.0, 0.0, 0.0)
+    assert out.cmd.reason.startswith("not started")
+    assert out.cmd.src_t_ns == T_OFFSET + 10 * MS and out.pose.src_t_ns == out.cmd.src_t_ns
+    assert out.cmd.t_ns == T_OFFSET + 10 * MS + 7  # stamped with the wall clock given
+    assert out.pose.pos_m == (4.5, 1.0, 5.0)  # first sample initialises the filter
+    out2 = own(core, 1, 30 * MS, 4.6, 1.0)
+    assert 4.5 < out2.pose.pos_m[0] < 4.6  # EMA runs while idle
+    assert (out.cmd.seq, out2.cmd.seq, out2.pose.seq) == (0, 1, 1)
+    encode(out2.cmd), encode(out2.pose)  # valid on the wire
+
+
+def test_idle_reason_names_a_pending_hold(scenario):
+    core = make_core(scenario, "uav2")
+    core.boot(0)
+    out = own(core, 0, 10 * MS, 4.5, 1.0)
+    assert out.cmd.mode == "idle" and "neighbour uav3 missing" in out.cmd.reason
+
+
+def test_track_output_equals_an_independent_controller(scenario):
+    core = make_core(scenario, "uav2")
+    ref = build_controller(scenario, "uav2")
+    core.boot(0)
+    core.handle("ctl", CTL, ctl("start"), 1 * MS, 0)
+    rng = np.random.default_rng(3)
+    for k in range(30):
+        mono = (k + 1) * 20 * MS
+        nb = {a.id: np.add(a.start_pos_m, rng.normal(0, 0.05, 2)) for a in scenario.agents}
+        for a in scenario.agents:
+            if a.id != "uav2":
+                nbr(core, a.id, k, mono - 5 * MS, nb[a.id])
+        p = np.add((4.5, 1.0), rng.normal(0, 0.05, 2))
+        out = own(core, k, mono, *p)
+        assert set(out.cmd.nbr_seq) == {"uav1", "uav3", "uav4"}
+        assert all(v == k for v in out.cmd.nbr_seq.values())
+        exp = ref.step(
+            t_ns=T_OFFSET + mono,
+            own_pos_m=p,
+            neighbours_m={j: tuple(nb[j]) for j in out.cmd.nbr_seq},
+            yaw_rad=0.0,
+            started=True,
+            hold_reason=None,
+            t_ref_s=(mono - 20 * MS) / 1e9,
+        )
+        assert out.cmd.mode == "track" == exp.mode
+        assert out.cmd.vel_mps[:2] == tuple(exp.cmd_mps)  # bit-exact: same inputs, same order
+        assert out.pose.vel_mps[:2] == tuple(exp.vel_est_mps)
+    assert any(v != 0.0 for v in out.cmd.vel_mps)
+
+
+def test_stale_out_neighbour_holds_then_resumes(scenario):
+    core = make_core(scenario, "uav2")  # uav2 senses uav3
+    core.boot(0)
+    core.handle("ctl", CTL, ctl("start"), 0, 0)
+    feed_all_neighbours(core, scenario, 0)
+    # age exactly stale_s is still fresh; one nanosecond more is stale
+    assert own(core, 0, 500 * MS, 4.5, 1.0).cmd.mode == "track"
+    for j in ("uav1", "uav4"):  # keep the collision candidates fresh
+        nbr(core, j, 1, 500 * MS, scenario.agents[scenario.agent_index(j)].start_pos_m)
+    out = own(core, 1, 500 * MS + 1, 4.5, 1.0)
+    assert out.cmd.mode == "hold" and out.cmd.vel_mps == (0.0, 0.0, 0.0)
+    assert "neighbour uav3 stale" in out.cmd.reason
+    assert "uav3" not in out.cmd.nbr_seq  # a stale pose is not an input
+    st = core.status(500 * MS + 2, 1)
+    assert st.mode == "hold" and "uav3" in st.hold_reason
+    nbr(core, "uav3", 1, 510 * MS, (9.0, -0.5))
+    out = own(core, 2, 520 * MS, 4.5, 1.0)
+    assert out.cmd.mode == "track" and out.cmd.nbr_seq["uav3"] == 1
+
+
+def test_stale_collision_candidate_is_left_out_without_hold(scenario):
+    core = make_core(scenario, "uav2")
+    core.boot(0)
+    core.handle("ctl", CTL, ctl("start"), 0, 0)
+    nbr(core, "uav1", 0, 0, (0.0, 0.0))  # collision candidate, will go stale
+    nbr(core, "uav3", 0, 550 * MS, (9.0, -0.5))
+    nbr(core, "uav4", 0, 550 * MS, (13.5, 0.0))
+    out = own(core, 0, 600 * MS, 4.5, 1.0)
+    assert out.cmd.mode == "track"
+    assert set(out.cmd.nbr_seq) == {"uav3", "uav4"}
+
+
+def test_collision_disabled_subscribes_out_neighbours_only(scenario):
+    import dataclasses
+
+    sc = scenario.with_changes(collision=dataclasses.replace(scenario.collision, enabled=False))
+    assert core_config(sc, "uav2").subscribed_ids == ("uav3",)
+    assert core_config(sc, "uav4").subscribed_ids == ()
+    assert set(core_config(scenario, "uav4").subscribed_ids) == {"uav1", "uav2", "uav3"}
+
+
+def test_controls_latch_and_resume(scenario):
+    core = make_core(scenario, "uav2")
+    core.boot(0)
+    feed_all_neighbours(core, scenario, 0)
+    core.handle("ctl", CTL, ctl("start"), 0, 0)
+    assert own(core, 0, 10 * MS, 4.5, 1.0).cmd.mode == "track"
+    core.handle("ctl", CTL, ctl("hold", target="uav3"), 11 * MS, 0)  # not for us
+    assert own(core, 1, 20 * MS, 4.5, 1.0).cmd.mode == "track"
+    t = 20 * MS
+    for action, reason in (("hold", REASON_CTL_HOLD), ("land", REASON_CTL_LAND)):
+        core.handle("ctl", CTL, ctl(action, target="uav2"), t + 1, 0)
+        for _ in range(2):  # latched: fresh data does not resume
+            t += 10 * MS
+            out = own(core, 0, t, 4.5, 1.0)
+            assert (out.cmd.mode, out.cmd.reason, out.cmd.vel_mps) == ("hold", reason, (0.0,) * 3)
+        core.handle("ctl", CTL, ctl("resume"), t + 1, 0)
+        t += 10 * MS
+        assert own(core, 0, t, 4.5, 1.0).cmd.mode == "track"
+    core.handle("ctl", CTL, ctl("emergency_stop"), t + 1, 0)
+    core.handle("ctl", CTL, ctl("start"), t + 2, 0)  # start does not clear an estop
+    out = own(core, 0, t + 10 * MS, 4.5, 1.0)
+    assert (out.cmd.mode, out.cmd.reason) == ("hold", REASON_ESTOP)
+    assert core.status(t + 11 * MS, 0).mode == "estop"
+    core.handle("ctl", CTL, ctl("hold"), t + 12 * MS, 0)
+    core.handle("ctl", CTL, ctl("resume", target="uav2"), t + 13 * MS, 0)  # clears both
+    assert own(core, 0, t + 20 * MS, 4.5, 1.0).cmd.mode == "track"
+    assert core.status(t + 21 * MS, 0).mode == "track"
+
+
+def test_estop_before_start_stays_idle_but_reports_estop(scenario):
+    core = make_core(scenario, "uav2")
+    core.boot(0)
+    feed_all_neighbours(core, scenario, 0)
+    core.handle("ctl", CTL, ctl("emergency_stop"), 1 * MS, 0)
+    out = own(core, 0, 10 * MS, 4.5, 1.0)
+    assert out.cmd.mode == "idle" and REASON_ESTOP in out.cmd.reason
+    assert core.status(11 * MS, 0).mode == "estop"
+    core.handle("ctl", CTL, ctl("start"), 12 * MS, 0)
+    assert own(core, 1, 20 * MS, 4.5, 1.0).cmd.mode == "hold"
+
+
+def test_leader_reference_time_from_own_samples(scenario):
+    core = make_core(scenario, "uav4")
+    ref = build_controller(scenario, "uav4")
+    core.boot(0)
+    t_base = 123 * S  # the leader's clock, unrelated to mono
+    outs = []
+    for k in range(60):
+        mono = k * 20 * MS
+        if k == 10:
+            core.handle("ctl", CTL, ctl("start"), mono - 1, 0)
+        if k == 12:
+            core.handle("ctl", CTL, ctl("start"), mono - 1, 0)  # a second start changes nothing
+        t = t_base + k * 20 * MS
+        p = (13.5, 0.0 + 0.01 * k)
+        outs.append(own(core, k, mono, *p, t_ns=t))
+        exp = ref.step(
+            t_ns=t,
+            own_pos_m=p,
+            neighbours_m={},
+            yaw_rad=0.0,
+            started=k >= 10,
+            hold_reason=None,
+            t_ref_s=max(0, k - 10) * 0.02,
+        )
+        assert outs[-1].cmd.vel_mps[:2] == tuple(exp.cmd_mps)
+    first = next(o.cmd for o in outs if o.cmd.mode != "idle" and o.cmd.src_t_ns != 0)
+    assert first.src_t_ns == core.start_t0_ns == t_base + 10 * 20 * MS
+    # the cosine reference (0, A cos ωt) dominates; +y at the start
+    assert outs[-1].cmd.vel_mps[1] > 0.5
+
+
+def test_own_position_stale_timer_publishes_zero_holds(scenario):
+    core = make_core(scenario, "uav1")
+    core.boot(0)
+    assert core.next_deadline_ns(0) == 0  # first status is due at boot
+    core.status(0, 0)
+    assert core.next_deadline_ns(0) == 200 * MS  # next status before the stale deadline
+    assert core.tick(499 * MS, 0) is None
+    cmd = core.tick(500 * MS, 5)
+    assert (cmd.mode, cmd.reason, cmd.src_t_ns, cmd.nbr_seq) == ("idle", "no own position", 0, {})
+    assert core.tick(550 * MS, 0) is None  # 10 Hz, not every wake-up
+    assert core.tick(600 * MS, 0) is not None
+    core.handle("ctl", CTL, ctl("start"), 610 * MS, 0)
+    feed_all_neighbours(core, scenario, 615 * MS)
+    out = own(core, 0, 620 * MS, 0.0, 0.0)
+    assert out.cmd.mode == "track"
+    assert core.tick(700 * MS, 0) is None  # fresh: no timer commands
+    assert core.next_deadline_ns(700 * MS) <= 620 * MS + 500 * MS + 1
+    cmd = core.tick(620 * MS + 500 * MS + 1, 0)
+    assert cmd.mode == "hold" and cmd.reason.startswith("own position stale")
+    assert cmd.vel_mps == (0.0, 0.0, 0.0) and cmd.seq == out.cmd.seq + 1
+    st = core.status(1200 * MS, 0)
+    assert st.mode == "hold" and st.hold_reason.startswith("own position stale")
+    assert st.links == ()  # no own position, no link diagnostics
+    core.handle("ctl", CTL, ctl("emergency_stop"), 1201 * MS, 0)
+    assert core.tick(1300 * MS, 0).reason == REASON_ESTOP
+
+
+def test_invalid_events_are_counted_per_key(scenario):
+    core = make_core(scenario, "uav2")
+    core.boot(0)
+    k_uwb = key("uav2", "uwb")
+    assert core.handle("uwb", k_uwb, uwb("uav9", 0, T_OFFSET, 1.0, 1.0), 0, 0) is None
+    assert own(core, 0, 10 * MS, 4.5, 1.0) is not None
+    assert own(core, 1, 20 * MS, 4.5, 1.0, t_ns=T_OFFSET + 10 * MS) is None  # not newer
+    assert own(core, 2, 30 * MS, 4.5e6, 1.0) is None  # implausible
+    nbr(core, "uav3", 0, 0, (3e6, 0.0))  # implausible neighbour
+    core.handle("pose", key("uav3", "pose"), pose("uav1", 0, 0.0, 0.0), 0, 0)  # wrong sender
+    core.handle("state", key("uav2", "state"), state("uav3", 0, yaw=0.0), 0, 0)
+    st = core.status(40 * MS, 0, {k_uwb: 5, "swarm/paper/ctl": 2})
+    assert st.invalid == {
+        k_uwb: 8,
+        key("uav3", "pose"): 2,
+        key("uav2", "state"): 1,
+        "swarm/paper/ctl": 2,
+    }
+    assert decode(type(st), encode(st)) == st
+
+
+def state(agent, seq, *, yaw=None, pos=None):
+    return VehicleState(
+        agent=agent, t_ns=T_OFFSET + seq, seq=seq, autopilot="ardupilot", mode="GUIDED",
+        armed=True, local_pos_m=None, local_vel_mps=None, yaw_rad=yaw, lat_deg=None,
+        lon_deg=None, alt_m=None, scenario_pos_m=pos, heartbeat_age_s=0.1, battery_v=None,
+        battery_pct=None, link_lost=0, link_received=1, rejected_signing=0, malformed=0,
+        watchdog="ok",
+    )  # fmt: skip
+
+
+def test_reported_yaw_turns_the_sectors_and_flags_mismatch(scenario):
+    core = make_core(scenario, "uav2")
+    ref = build_controller(scenario, "uav2")
+    core.boot(0)
+    core.handle("ctl", CTL, ctl("start"), 0, 0)
+    feed_all_neighbours(core, scenario, 0)
+    yaw = math.radians(12.0)
+    core.handle("state", key("uav2", "state"), state("uav2", 41, yaw=yaw), 1 * MS, 0)
+    core.handle("state", key("uav2", "state"), state("uav2", 42), 2 * MS, 0)  # no yaw: keep
+    out = own(core, 0, 10 * MS, 4.5, 1.0)
+    assert out.cmd.nbr_seq["uav2"] == 41  # own id -> seq of the VehicleState whose yaw was used
+    nb = {a.id: a.start_pos_m for a in scenario.agents if a.id != "uav2"}
+    exp = ref.step(t_ns=T_OFFSET + 10 * MS, own_pos_m=(4.5, 1.0), neighbours_m=nb,
+                   yaw_rad=yaw, started=True, hold_reason=None, t_ref_s=0.0)  # fmt: skip
+    assert out.cmd.vel_mps[:2] == tuple(exp.cmd_mps)
+    st = core.status(11 * MS, 0)
+    assert st.yaw_rad == yaw and st.yaw_mismatch
+    core.handle("state", key("uav2", "state"), state("uav2", 43, yaw=math.radians(-9.0)), 12, 0)
+    assert not core.status(13 * MS, 0).yaw_mismatch
+    core.handle("state", key("uav2", "state"), state("uav2", 44, yaw=2 * math.pi), 14, 0)
+    assert not core.status(15 * MS, 0).yaw_mismatch  # angles wrap
+
+
+def test_mavlink_position_source_steps_on_state(scenario):
+    core = make_core(scenario, "uav2", position_source="mavlink")
+    core.boot(0)
+    feed_all_neighbours(core, scenario, 0)
+    assert own(core, 0, 10 * MS, 4.5, 1.0) is None  # uwb is not the source
+    assert core.handle("state", key("uav2", "state"), state("uav2", 1, yaw=0.0), 11 * MS, 0) is None
+    st = state("uav2", 2, yaw=0.0, pos=(4.5, 1.0, 5.0))
+    out = core.handle("state", key("uav2", "state"), st, 12 * MS, 0)
+    assert out.cmd.src_t_ns == st.t_ns and out.cmd.nbr_seq["uav2"] == 2
+
+
+def test_status_links_and_loop_rate(scenario):
+    core = make_core(scenario, "uav3")
+    core.boot(0)
+    core.handle("ctl", CTL, ctl("start"), 0, 0)
+    core.status(0, 0)
+    for k in range(10):
+        feed_all_neighbours(core, scenario, k * 20 * MS, seq=k)
+        own(core, k, k * 20 * MS + 1, 9.0, -0.5)
+    st = core.status(200 * MS, 0)
+    assert st.loop_hz == pytest.approx(50.0)
+    (link,) = st.links
+    assert link.target == "uav4" and link.sector == 0
+    assert link.inside_sector and link.inside_approx and not link.in_collision
+    assert all(m > 0 for m in link.margins_m) and math.isfinite(link.energy)
+    assert st.mode == "track" and st.hold_reason == ""
+    assert core.status(400 * MS, 0).loop_hz == 0.0
