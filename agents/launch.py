@@ -1,0 +1,697 @@
+"""``swarm up``: a whole swarm on this machine, flown, recorded and reported.
+
+Processes (each in its own process group, its log in ``<out>/logs/<name>.log``):
+
+- the simulated vehicles (``swarm vehicles``, one process; skipped with ``--mavlink``),
+- one MAVLink bridge per UAV (``swarm bridge mavlink --arm --takeoff ALT``),
+- one agent per UAV (``swarm agent``),
+- the recorder (``swarm record``; skipped with ``--no-record``),
+- with ``--router`` a zenoh router (``swarm router``) that every process connects to.
+
+Bus topology: zenoh peers on 127.0.0.1 with multicast scouting off. Without a router the
+launcher's own session listens on one free port and every child ``--connect``s to it;
+zenoh's gossip then introduces the peers to each other. The launcher's session also
+watches liveliness, ``state`` and ``status`` and sends ``start``/``land`` on ``ctl``.
+
+Sequence: start the recorder, the vehicles, the agents and the bridges; wait until each is
+alive (its liveliness token or 'ready' line; bounded, else an error naming it with its log
+tail); wait until every vehicle is armed and airborne; send ``start``; run the scenario
+duration (simulated seconds; wall time = duration / speed) with a progress bar; send
+``land``; wait until all have landed; stop everything (SIGINT, SIGKILL after a timeout),
+recorder last; run the report on the MCAP and print the verdict. Ctrl-C at any moment
+lands, stops cleanly and still leaves a valid MCAP; a second Ctrl-C skips the landing wait.
+
+Exit code: 0 all links held and every process behaved; 1 a link broke or a process failed;
+2 bad arguments; 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import datetime as dt
+import json
+import math
+import os
+import queue
+import random
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Final
+
+from agents._procs import Child, ChildError, stop_all, swarm_argv
+from agents.monitor import MonitorModel
+
+__all__ = ["LaunchError", "UpConfig", "main", "run_up"]
+
+#: Name the launcher signs its Control messages with.
+ISSUER: Final[str] = "launcher"
+#: A vehicle counts as airborne above this fraction of the take-off altitude.
+AIRBORNE_FRAC: Final[float] = 0.8
+#: A vehicle counts as landed below this height (when it has not disarmed yet), m.
+LANDED_M: Final[float] = 0.3
+#: How long children get to exit after SIGINT before SIGKILL, s.
+STOP_TIMEOUT_S: Final[float] = 8.0
+
+
+class LaunchError(RuntimeError):
+    """The swarm could not be brought up or flown; the message says which process/step."""
+
+
+@dataclass(frozen=True)
+class UpConfig:
+    """What ``swarm up`` runs (validated by :func:`config_from_args`).
+
+    duration_s: scenario time to fly after ``start``, simulated s (None: the scenario's).
+    speed: simulated time / wall time. mavlink: agent id -> MAVLink URL of an external
+    vehicle (all UAVs or none). position_source: ``uwb`` or ``mavlink`` (None: ``uwb`` in
+    simulation, ``mavlink`` for external vehicles).
+    """
+
+    scenario: str = "paper"
+    duration_s: float | None = None
+    speed: float = 1.0
+    out_dir: Path | None = None
+    record: bool = True
+    router: bool = False
+    mavlink: dict[str, str] = field(default_factory=dict)
+    position_source: str | None = None
+    secure: bool = False
+    json: bool = False
+    start_timeout_s: float | None = None
+    takeoff_timeout_s: float | None = None
+    land_timeout_s: float | None = None
+
+
+# ------------------------------------------------------------------------------ helpers
+
+
+def free_tcp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def free_udp_base(n: int, *, spacing: int = 10, tries: int = 200) -> int:
+    """A base port P such that UDP P + spacing*k (k < n) are all free on 127.0.0.1 now."""
+    rng = random.Random()
+    for _ in range(tries):
+        base = rng.randrange(20000, 60000 - spacing * n)
+        socks: list[socket.socket] = []
+        try:
+            for k in range(n):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", base + spacing * k))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise LaunchError(f"no free block of {n} UDP ports (spacing {spacing}) on 127.0.0.1")
+
+
+def _parse_mavlink(items: Sequence[str], ids: Sequence[str]) -> dict[str, str]:
+    out: dict[str, str] = {}
+    for item in items:
+        agent, sep, url = item.partition("=")
+        if not sep or not agent or not url:
+            raise ValueError(
+                f"--mavlink {item!r}: expected ID=URL, e.g. uav1=udpout:127.0.0.1:14550")
+        if agent not in ids:
+            raise ValueError(f"--mavlink {item!r}: no agent {agent!r} in the scenario "
+                             f"(agents: {', '.join(ids)})")
+        if agent in out:
+            raise ValueError(f"--mavlink: agent {agent!r} given twice")
+        out[agent] = url
+    if out and set(out) != set(ids):
+        missing = [a for a in ids if a not in out]
+        raise ValueError("--mavlink must name every UAV to fly external vehicles "
+                         f"(missing: {', '.join(missing)})")
+    return out
+
+
+def _fmt_m(v: float | None) -> str:
+    return "-" if v is None else f"{v:.2f} m"
+
+
+@dataclass
+class _Proc:
+    """A child plus how to tell that it is up."""
+
+    child: Child
+    group: str  # "router" | "recorder" | "vehicles" | "agent" | "bridge"
+    token: str | None = None  # liveliness key it declares, if any
+    ready: Callable[[str], bool] | None = None  # 'ready' log-line predicate, if any
+
+
+@dataclass
+class RunStats:
+    """What the launcher saw while flying (used when there is no recording)."""
+
+    started_mono_s: float | None = None
+    links_seen: set[tuple[str, str]] = field(default_factory=set)
+    broken: dict[tuple[str, str], float] = field(default_factory=dict)  # link -> first t_s
+    min_margin_m: float | None = None
+    status_msgs: int = 0
+
+
+# ------------------------------------------------------------------------------ the run
+
+
+class Launch:
+    """One ``swarm up`` run; :meth:`run` returns the exit code."""
+
+    def __init__(self, cfg: UpConfig, *, out: Any = None, err: Any = None) -> None:
+        from rich.console import Console
+
+        from swarm.config import load_scenario
+
+        self.cfg = cfg
+        self.scenario = load_scenario(cfg.scenario)
+        self.ids = self.scenario.ids
+        self.swarm = self.scenario.swarm
+        self.duration_s = float(cfg.duration_s if cfg.duration_s is not None
+                                else self.scenario.duration_s)
+        self.external = bool(cfg.mavlink)
+        self.position_source = cfg.position_source or ("mavlink" if self.external else "uwb")
+        stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+        self.out_dir = Path(cfg.out_dir) if cfg.out_dir is not None else Path("runs") / stamp
+        self.logs_dir = self.out_dir / "logs"
+        self.mcap_path = self.out_dir / "run.mcap"
+        self.report_dir = self.out_dir / "report"
+        # Human output goes to stderr when stdout must end with the JSON verdict.
+        self.console = Console(file=err if cfg.json else out, stderr=cfg.json and err is None)
+        self.stdout = out if out is not None else sys.stdout
+        self.procs: list[_Proc] = []
+        self.interrupts = 0
+        self.interrupted = threading.Event()
+        self.events: queue.SimpleQueue[tuple[str, str, Any, float]] = queue.SimpleQueue()
+        self.alive: set[str] = set()
+        self.model = MonitorModel(
+            swarm=self.swarm, expected_agents=self.ids,
+            expected_links=[(self.ids[i], self.ids[j]) for i, j in self.scenario.edges],
+            stale_s=self.scenario.safety.stale_s, collision_m=self.scenario.collision.r_c_m,
+            hard_m=self.scenario.collision.r_h_m,
+        )
+        self.stats = RunStats()
+        self.flying = False  # between 'start' and 'land': link breaks count
+        self.failures: list[str] = []
+        self.bus: Any = None
+        self.ctl: Any = None
+        self.seq = 0
+        self.keys_dir = self.out_dir / "keys"
+        self._raise_on_signal = False  # True while a Ctrl-C should break the current wait
+
+    # ---- bus side ------------------------------------------------------------------
+    def _on_sample(self, key: str, payload: bytes) -> None:
+        self.events.put(("sample", key, payload, time.monotonic()))
+
+    def _on_alive(self, key: str, alive: bool) -> None:
+        self.events.put(("alive", key, alive, time.monotonic()))
+
+    def pump(self, timeout_s: float = 0.0) -> None:
+        """Apply queued bus events (waiting up to ``timeout_s`` for the first one)."""
+        from swarm.messages import AgentStatus
+
+        first = True
+        while True:
+            try:
+                if first and timeout_s > 0:
+                    what, key, value, t = self.events.get(timeout=timeout_s)
+                else:
+                    what, key, value, t = self.events.get_nowait()
+            except queue.Empty:
+                return
+            first = False
+            if what == "alive":
+                (self.alive.add if value else self.alive.discard)(key)
+                self.model.on_alive(key, bool(value))
+                continue
+            self.model.on_payload(key, value, t)
+            if key.endswith("/status") and self.flying:
+                view = self.model._agents.get(key.split("/")[2])
+                status = view.status if view is not None else None
+                if isinstance(status, AgentStatus):
+                    self._account(status, t)
+
+    def _account(self, status: Any, t_mono: float) -> None:
+        self.stats.status_msgs += 1
+        start = self.stats.started_mono_s or t_mono
+        for link in status.links:
+            name = (status.agent, link.target)
+            self.stats.links_seen.add(name)
+            low = min(link.margins_m)
+            if self.stats.min_margin_m is None or low < self.stats.min_margin_m:
+                self.stats.min_margin_m = low
+            if not link.inside_sector and name not in self.stats.broken:
+                self.stats.broken[name] = (t_mono - start) * self.cfg.speed
+
+    def send(self, action: str) -> None:
+        from swarm.messages import Control
+
+        if self.ctl is None:
+            return
+        self.ctl.put(Control(issuer=ISSUER, t_ns=time.time_ns(), seq=self.seq, action=action,
+                             target="*"))
+        self.seq += 1
+        self.say(f"sent [bold]{action}[/] to all")
+
+    def say(self, text: str) -> None:
+        self.console.print(f"[dim]{time.strftime('%H:%M:%S')}[/] {text}")
+
+    # ---- processes -----------------------------------------------------------------
+    def _bus_args(self, endpoint: str, role: str) -> list[str]:
+        args = ["--connect", endpoint, "--no-multicast"]
+        if self.cfg.secure:
+            from swarm import security
+
+            args += ["--zenoh-config", str(security.role_config_path(self.keys_dir, role))]
+        return args
+
+    def _add(self, name: str, group: str, argv: list[str], *, token: str | None = None,
+             ready: Callable[[str], bool] | None = None) -> _Proc:
+        proc = _Proc(Child(name, argv, self.logs_dir / f"{name}.log"), group, token, ready)
+        self.procs.append(proc)
+        return proc
+
+    def plan(self, endpoint: str) -> None:
+        """Build the process list (not started yet)."""
+        from swarm import keys
+
+        sc = self.cfg.scenario
+        speed = ["--speed", repr(self.cfg.speed)] if self.cfg.speed != 1.0 else []
+        if self.cfg.record:
+            self._add("recorder", "recorder",
+                      swarm_argv("record", "--out", str(self.mcap_path), "--swarm", self.swarm,
+                                 "--scenario", sc, *self._bus_args(endpoint, "ground")),
+                      token=_process_key(keys, self.swarm, "_ground", "recorder"),
+                      ready=_ready_word)
+        urls = dict(self.cfg.mavlink)
+        if not self.external:
+            base = free_udp_base(len(self.ids))
+            self._add("vehicles", "vehicles",
+                      swarm_argv("vehicles", "--scenario", sc, "--base-port", str(base),
+                                 *speed, *self._bus_args(endpoint, "sim")),
+                      token=None, ready=lambda line: line.startswith('{"vehicles"'))
+            urls = {a: f"udpout:127.0.0.1:{base + 10 * k}" for k, a in enumerate(self.ids)}
+        for agent in self.ids:
+            self._add(f"agent-{agent}", "agent",
+                      swarm_argv("agent", "--id", agent, "--scenario", sc,
+                                 "--position-source", self.position_source, *speed,
+                                 *self._bus_args(endpoint, agent)),
+                      token=keys.alive_key(self.swarm, agent), ready=_ready_word)
+        alt = self.scenario.altitude_m
+        for agent in self.ids:
+            self._add(f"bridge-{agent}", "bridge",
+                      swarm_argv("bridge", "mavlink", "--id", agent, "--mavlink", urls[agent],
+                                 "--arm", "--takeoff", repr(alt), "--scenario", sc, *speed,
+                                 *self._bus_args(endpoint, agent)),
+                      token=_process_key(keys, self.swarm, agent, "bridge"))
+
+    def start_all(self) -> None:
+        for proc in self.procs:
+            if proc.group == "router":
+                continue
+            proc.child.start()
+
+    def wait_up(self, timeout_s: float) -> None:
+        """Wait until every process is alive (token and/or 'ready' line), bounded."""
+        deadline = time.monotonic() + timeout_s
+        pending = [p for p in self.procs if p.group != "router"]
+        while pending:
+            self.pump(0.05)
+            if self.interrupted.is_set():
+                raise KeyboardInterrupt
+            still = []
+            for p in pending:
+                if not p.child.running():
+                    raise p.child.failure("exited during start-up")
+                ok = (p.token is None or p.token in self.alive) and (
+                    p.ready is None or p.child.has_line(p.ready))
+                if not ok:
+                    still.append(p)
+            pending = still
+            if pending and time.monotonic() > deadline:
+                p = pending[0]
+                what = (f"declared no liveliness token {p.token}" if p.token and
+                        p.token not in self.alive else "printed no 'ready' line")
+                others = ", ".join(q.child.name for q in pending[1:])
+                extra = f" (also not up: {others})" if others else ""
+                raise p.child.failure(f"{what} within {timeout_s:.0f} s{extra}")
+
+    def check_children(self) -> None:
+        for p in self.procs:
+            if p.child.proc is not None and not p.child.running():
+                raise p.child.failure("exited unexpectedly")
+
+    def _heights(self) -> dict[str, tuple[bool, float | None]]:
+        out: dict[str, tuple[bool, float | None]] = {}
+        for agent in self.ids:
+            view = self.model._agents.get(agent)
+            state = view.state if view is not None else None
+            if state is None:
+                continue
+            z = state.local_pos_m[2] if state.local_pos_m is not None else None
+            out[agent] = (state.armed, z)
+        return out
+
+    def wait_airborne(self, timeout_s: float) -> None:
+        target = AIRBORNE_FRAC * self.scenario.altitude_m
+        deadline = time.monotonic() + timeout_s
+        while True:
+            self.pump(0.05)
+            if self.interrupted.is_set():
+                raise KeyboardInterrupt
+            self.check_children()
+            heights = self._heights()
+            up = [a for a, (armed, z) in heights.items() if armed and z is not None and z >= target]
+            if len(up) == len(self.ids):
+                return
+            if time.monotonic() > deadline:
+                missing = [a for a in self.ids if a not in up]
+                detail = ", ".join(
+                    f"{a} ({'no state' if a not in heights else _airborne_text(*heights[a])})"
+                    for a in missing)
+                bridge = next(p for p in self.procs if p.child.name == f"bridge-{missing[0]}")
+                raise bridge.child.failure(
+                    f"did not get {detail} airborne (>= {target:.1f} m) within {timeout_s:.0f} s")
+
+    def wait_landed(self, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            self.pump(0.05)
+            heights = self._heights()
+            flying = [a for a in self.ids if a in heights and heights[a][0]
+                      and (heights[a][1] is None or heights[a][1] > LANDED_M)]
+            if not flying:
+                return True
+            if time.monotonic() > deadline or self.interrupts >= 2:
+                self.failures.append(f"not landed within {timeout_s:.0f} s: {', '.join(flying)}")
+                return False
+
+    def fly(self) -> None:
+        """Send start, run the duration with a progress bar, return (landing is separate)."""
+        from rich.progress import BarColumn, Progress, TextColumn
+
+        wall_s = self.duration_s / self.cfg.speed
+        self.stats.started_mono_s = time.monotonic()
+        self.flying = True
+        self.send("start")
+        end = self.stats.started_mono_s + wall_s
+        columns = (TextColumn("[bold]flying"), BarColumn(), TextColumn("{task.description}"))
+        interactive = self.console.is_terminal
+        next_line = time.monotonic() + 5.0
+        with Progress(*columns, console=self.console, transient=False,
+                      disable=not interactive) as progress:
+            task = progress.add_task("", total=wall_s)
+            while True:
+                now = time.monotonic()
+                if now >= end or self.interrupted.is_set():
+                    break
+                self.pump(min(0.25, end - now))
+                self.check_children()
+                text = self._progress_text(now)
+                progress.update(task, completed=min(wall_s, now - self.stats.started_mono_s),
+                                description=text)
+                if not interactive and now >= next_line:
+                    next_line = now + 5.0
+                    self.say(text)
+        self.flying = False
+
+    def _progress_text(self, now: float) -> str:
+        t_sim = (now - (self.stats.started_mono_s or now)) * self.cfg.speed
+        snap_links = self.model.links()
+        held = sum(1 for _, lk in snap_links if lk.sector >= 0 and lk.inside_sector)
+        broken = len(self.stats.broken)
+        low = self.stats.min_margin_m
+        return (f"t {t_sim:5.1f}/{self.duration_s:.0f} s  links {held}/{len(snap_links)} held"
+                f"{f' ({broken} broke)' if broken else ''}  min margin {_fmt_m(low)}")
+
+    # ---- report --------------------------------------------------------------------
+    def report(self) -> dict[str, Any]:
+        """The verdict: from the MCAP through ``swarm report`` (or the launcher's own
+        observations with --no-record)."""
+        if not self.cfg.record:
+            return {
+                "source": "launcher (no recording)",
+                "links_held": not self.stats.broken and len(self.stats.links_seen) > 0,
+                "min_margin_m": self.stats.min_margin_m,
+                "broken_links": [f"{a}>{b}" for a, b in self.stats.broken],
+            }
+        if not self.mcap_path.is_file():
+            raise LaunchError(f"the recorder left no MCAP at {self.mcap_path}")
+        log_path = self.logs_dir / "report.log"
+        argv = swarm_argv("report", str(self.mcap_path), "--out", str(self.report_dir), "--json")
+        with open(log_path, "wb") as log:
+            try:
+                done = subprocess.run(argv, stdout=subprocess.PIPE, stderr=log, timeout=120,
+                                      start_new_session=True, check=False)
+            except subprocess.TimeoutExpired as err:
+                raise LaunchError(f"swarm report did not finish within 120 s ({log_path})") from err
+            log.write(done.stdout)
+        lines = [ln for ln in done.stdout.decode(errors="replace").splitlines() if ln.strip()]
+        try:
+            verdict = json.loads(lines[-1])
+        except (IndexError, ValueError) as err:
+            text = log_path.read_text(errors="replace")[-2000:]
+            raise LaunchError(f"swarm report gave no JSON verdict (exit {done.returncode}); "
+                              f"{log_path}:\n{text}") from err
+        if not isinstance(verdict, dict):
+            raise LaunchError(f"swarm report printed {type(verdict).__name__}, not a JSON object")
+        verdict.setdefault("source", "report")
+        return verdict
+
+    # ---- the whole run -------------------------------------------------------------
+    def run(self) -> int:
+        from swarm import bus as busmod
+        from swarm import keys
+
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.logs_dir.mkdir(parents=True, exist_ok=True)
+        (self.out_dir / "scenario.toml").write_text(self.scenario.source_text, encoding="utf-8")
+        n = len(self.ids)
+        start_timeout = self.cfg.start_timeout_s or (30.0 + 1.5 * (2 * n + 2))
+        takeoff_timeout = self.cfg.takeoff_timeout_s or (
+            (20.0 + 2.0 * self.scenario.altitude_m) / self.cfg.speed + 15.0
+            if not self.external else 120.0)
+        land_timeout = self.cfg.land_timeout_s or (
+            (10.0 + 3.0 * self.scenario.altitude_m) / self.cfg.speed + 10.0
+            if not self.external else 120.0)
+        previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        proto = "tls" if self.cfg.secure else "tcp"
+        port = free_tcp_port()
+        endpoint = f"{proto}/127.0.0.1:{port}"
+        code = 0
+        verdict: dict[str, Any] | None = None
+        self._raise_on_signal = True
+        try:
+            if self.cfg.secure:
+                from swarm import security
+
+                security.init_keys(self.keys_dir, swarm=self.swarm, agents=self.ids,
+                                   grounds=("ground",), routers=("router",), sims=("sim",),
+                                   force=True)
+            if self.cfg.router:
+                router = self._add("router", "router", swarm_argv(
+                    "router", "--listen", endpoint, "--no-multicast",
+                    *(["--zenoh-config", str(security.role_config_path(self.keys_dir, "router"))]
+                      if self.cfg.secure else [])))
+                router.child.start()
+                router.child.wait_line(_ready_word, 20.0)
+                opts = self._launcher_options(listen=(), connect=(endpoint,))
+            else:
+                opts = self._launcher_options(listen=(endpoint,), connect=())
+            self.bus = busmod.Bus.open(opts)
+            self.bus.subscribe_raw(keys.swarm_glob(self.swarm), self._on_sample)
+            alive = keys.alive_glob(self.swarm)
+            self.bus.subscribe_liveliness(alive if alive.endswith("**") else alive + "/**",
+                                          self._on_alive)
+            self.ctl = self.bus.publisher(keys.ctl_key(self.swarm), reliable=True)
+            self.plan(endpoint)
+            self.say(f"starting {len(self.procs)} processes for {n} UAVs "
+                     f"({'external vehicles' if self.external else 'simulated vehicles'}, "
+                     f"speed {self.cfg.speed:g}x, bus {endpoint}); logs in {self.logs_dir}")
+            t0 = time.monotonic()
+            self.start_all()
+            self.wait_up(start_timeout)
+            self.say(f"all {len(self.procs)} processes up in {time.monotonic() - t0:.1f} s; "
+                     "taking off")
+            self.wait_airborne(takeoff_timeout)
+            self.say(f"all {n} airborne; flying {self.duration_s:g} s of scenario "
+                     f"({self.duration_s / self.cfg.speed:.1f} s wall)")
+            self.fly()
+        except KeyboardInterrupt:
+            self.interrupted.set()
+        except (ChildError, LaunchError, ValueError, OSError) as err:
+            self.failures.append(str(err))
+            self.console.print(f"[bold red]swarm up:[/] {err}", highlight=False)
+        finally:
+            self._raise_on_signal = False
+            self.flying = False
+            try:
+                if self.ctl is not None and any(p.group == "bridge" for p in self.procs):
+                    with contextlib.suppress(Exception):
+                        self.send("land")
+                        self.wait_landed(land_timeout)
+            finally:
+                self._stop_everything()
+                for s, h in previous.items():
+                    signal.signal(s, h)
+        if self.interrupted.is_set():
+            self.say("interrupted: landed and stopped")
+        try:
+            if self.cfg.record and not self.mcap_path.is_file():
+                raise LaunchError(f"the recorder left no MCAP at {self.mcap_path}")
+            if self.stats.started_mono_s is not None or self.mcap_path.is_file():
+                verdict = self.report()
+        except LaunchError as err:
+            self.failures.append(str(err))
+            self.console.print(f"[bold red]swarm up:[/] {err}", highlight=False)
+        held = bool(verdict and verdict.get("links_held") is True)
+        if self.interrupted.is_set():
+            code = 130
+        elif self.failures or not held:
+            code = 1
+        self._print_result(verdict, code)
+        return code
+
+    def _launcher_options(self, *, listen: Sequence[str], connect: Sequence[str]) -> Any:
+        from swarm import bus as busmod
+
+        if self.cfg.secure:
+            from swarm import security
+
+            return security.secure_bus_options(self.keys_dir, "ground", listen=listen,
+                                               connect=connect)
+        return busmod.BusOptions(mode="peer", listen=tuple(listen), connect=tuple(connect),
+                                 multicast=False)
+
+    def _stop_everything(self) -> None:
+        # Agents, bridges and vehicles first (together), then the recorder so it keeps
+        # every last message, then the router; the launcher's session closes last.
+        order = (("agent", "bridge", "vehicles"), ("recorder",), ("router",))
+        for groups in order:
+            children = [p.child for p in self.procs if p.group in groups]
+            codes = stop_all(children, timeout_s=STOP_TIMEOUT_S)
+            for name, rc in codes.items():
+                if rc not in (0, None, -signal.SIGINT, 130):
+                    self.failures.append(f"{name} exited with code {rc} "
+                                         f"(log {self.logs_dir / (name + '.log')})")
+        if self.bus is not None:
+            self.bus.close()
+            self.bus = None
+
+    def _on_signal(self, signum: int, _frame: Any) -> None:
+        self.interrupts += 1
+        self.interrupted.set()
+        if self._raise_on_signal and threading.current_thread() is threading.main_thread():
+            self._raise_on_signal = False
+            # Break out of whichever wait we are in; the finally blocks land and stop.
+            raise KeyboardInterrupt
+
+    def _print_result(self, verdict: dict[str, Any] | None, code: int) -> None:
+        held = verdict.get("links_held") if verdict else None
+        low = verdict.get("min_margin_m") if verdict else None
+        style = "bold green" if held and code == 0 else "bold red"
+        word = "links held" if held else ("LINK BROKEN" if verdict else "no verdict")
+        self.console.print(f"[{style}]{word}[/]  min margin {_fmt_m(low)}  "
+                           f"(verdict from {verdict.get('source') if verdict else '-'})")
+        for failure in self.failures:
+            self.console.print(f"[red]  - {failure.splitlines()[0]}[/]", highlight=False)
+        self.console.print(f"run directory  {self.out_dir}")
+        if self.cfg.record:
+            self.console.print(f"recording      {self.mcap_path}")
+            self.console.print(f"report         {self.report_dir}")
+        self.console.print(f"process logs   {self.logs_dir}")
+        if self.cfg.json:
+            out = {"links_held": held, "min_margin_m": low, "exit_code": code,
+                   "interrupted": self.interrupted.is_set(), "failures": self.failures,
+                   "out_dir": str(self.out_dir),
+                   "mcap": str(self.mcap_path) if self.cfg.record else None,
+                   "verdict": verdict}
+            print(json.dumps(out, default=str), file=self.stdout, flush=True)
+
+
+def _ready_word(line: str) -> bool:
+    return line.split(" ", 1)[0].strip().lower() == "ready"
+
+
+def _airborne_text(armed: bool, z: float | None) -> str:
+    return f"armed={armed}, height {'-' if z is None else f'{z:.1f} m'}"
+
+
+def _process_key(keys_mod: Any, swarm: str, name: str, role: str) -> str | None:
+    make = getattr(keys_mod, "process_alive_key", None)
+    return make(swarm, name, role) if make is not None else None
+
+
+# ------------------------------------------------------------------------------ CLI
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="swarm up",
+        description="Run a whole swarm on this machine (vehicles, bridges, agents, recorder), "
+        "fly the scenario, record it and report the verdict.",
+    )
+    p.add_argument("scenario", nargs="?", default="paper", help="scenario name or TOML path")
+    p.add_argument("--duration", type=float, default=None,
+                   help="scenario seconds to fly after start (default: the scenario's)")
+    p.add_argument("--speed", type=float, default=1.0, help="simulated time / wall time")
+    p.add_argument("--out", default=None, help="run directory (default runs/<timestamp>/)")
+    p.add_argument("--no-record", action="store_true", help="start no recorder (no MCAP)")
+    p.add_argument("--router", action="store_true", help="connect everything to a swarm router")
+    p.add_argument("--mavlink", action="append", default=[], metavar="ID=URL",
+                   help="fly an external vehicle for this UAV (give it for every UAV)")
+    p.add_argument("--position-source", choices=("uwb", "mavlink"), default=None,
+                   help="agents' position source (default: uwb simulated, mavlink external)")
+    p.add_argument("--secure", action="store_true",
+                   help="TLS with mutual authentication and access control (keys in <out>/keys)")
+    p.add_argument("--json", action="store_true", help="print the verdict as JSON (last line)")
+    p.add_argument("--start-timeout", type=float, default=None, help="bound for start-up, s")
+    return p
+
+
+def config_from_args(ns: argparse.Namespace) -> UpConfig:
+    """Validate the parsed arguments; ValueError naming the bad one."""
+    from swarm.config import load_scenario
+
+    if not (ns.speed > 0 and math.isfinite(ns.speed)):
+        raise ValueError(f"--speed must be a positive number, got {ns.speed}")
+    if ns.duration is not None and not (ns.duration > 0 and math.isfinite(ns.duration)):
+        raise ValueError(f"--duration must be a positive number of seconds, got {ns.duration}")
+    scenario = load_scenario(ns.scenario)
+    mavlink = _parse_mavlink(ns.mavlink, scenario.ids)
+    return UpConfig(scenario=ns.scenario, duration_s=ns.duration, speed=ns.speed,
+                    out_dir=Path(ns.out) if ns.out else None, record=not ns.no_record,
+                    router=ns.router, mavlink=mavlink, position_source=ns.position_source,
+                    secure=ns.secure, json=ns.json, start_timeout_s=ns.start_timeout)
+
+
+def run_up(cfg: UpConfig) -> int:
+    """Run one swarm; returns the exit code (see the module docstring)."""
+    return Launch(cfg).run()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    ns = parser.parse_args(argv)
+    try:
+        cfg = config_from_args(ns)
+    except ValueError as err:  # ConfigError too
+        parser.error(str(err))
+    os.environ.setdefault("PYTHONUNBUFFERED", "1")
+    return run_up(cfg)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
