@@ -88,10 +88,10 @@ def test_enu_small_offsets_match_radii_of_curvature() -> None:
     m_m = WGS84_A_M * (1 - WGS84_E2) / (1 - WGS84_E2 * math.sin(phi) ** 2) ** 1.5  # meridian
     n_m = WGS84_A_M / math.sqrt(1 - WGS84_E2 * math.sin(phi) ** 2)  # prime vertical
     d = 1e-5  # deg: ~1.1 m, where the tangent plane is exact to < 1e-6 m
-    e, n, u = geodetic_to_enu(lat0 + d, lon0, alt0, ORIGIN)
+    e, n, _u = geodetic_to_enu(lat0 + d, lon0, alt0, ORIGIN)
     assert n == pytest.approx((m_m + alt0) * math.radians(d), rel=1e-6)
     assert e == pytest.approx(0.0, abs=1e-9)
-    e, n, u = geodetic_to_enu(lat0, lon0 + d, alt0, ORIGIN)
+    e, n, _u = geodetic_to_enu(lat0, lon0 + d, alt0, ORIGIN)
     assert e == pytest.approx((n_m + alt0) * math.cos(phi) * math.radians(d), rel=1e-6)
     assert geodetic_to_enu(lat0, lon0, alt0 + 12.5, ORIGIN) == pytest.approx((0, 0, 12.5),
                                                                               abs=1e-9)
@@ -103,7 +103,7 @@ def test_enu_curvature_drop() -> None:
     phi = math.radians(lat0)
     n_m = WGS84_A_M / math.sqrt(1 - WGS84_E2 * math.sin(phi) ** 2)
     dlon = math.degrees(1000.0 / (n_m * math.cos(phi)))
-    e, n, u = geodetic_to_enu(lat0, lon0 + dlon, 0.0, (lat0, lon0, 0.0))
+    e, _n, u = geodetic_to_enu(lat0, lon0 + dlon, 0.0, (lat0, lon0, 0.0))
     assert e == pytest.approx(1000.0, abs=0.01)
     assert u == pytest.approx(-(1000.0**2) / (2 * n_m), rel=0.01)
 
