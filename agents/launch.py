@@ -57,6 +57,12 @@ ISSUER: Final[str] = "launcher"
 AIRBORNE_FRAC: Final[float] = 0.8
 #: A vehicle counts as landed below this height (when it has not disarmed yet), m.
 LANDED_M: Final[float] = 0.3
+#: The MAVLink bridge's defaults (its --cmd-timeout, --failsafe-timeout, --rate), scaled
+#: by --speed because the bridge measures them on the wall clock.
+BRIDGE_CMD_TIMEOUT_S: Final[float] = 0.5
+BRIDGE_FAILSAFE_TIMEOUT_S: Final[float] = 2.0
+BRIDGE_RATE_HZ: Final[float] = 20.0
+BRIDGE_RATE_MAX_HZ: Final[float] = 50.0
 #: How long children get to exit after SIGINT before SIGKILL, s.
 STOP_TIMEOUT_S: Final[float] = 8.0
 
@@ -189,7 +195,8 @@ class Launch:
         self.mcap_path = self.out_dir / "run.mcap"
         self.report_dir = self.out_dir / "report"
         # Human output goes to stderr when stdout must end with the JSON verdict.
-        self.console = Console(file=err if cfg.json else out, stderr=cfg.json and err is None)
+        self.console = Console(file=err if cfg.json else out, stderr=cfg.json and err is None,
+                               soft_wrap=True)
         self.stdout = out if out is not None else sys.stdout
         self.procs: list[_Proc] = []
         self.interrupts = 0
@@ -293,8 +300,9 @@ class Launch:
             self._add("recorder", "recorder",
                       swarm_argv("record", "--out", str(self.mcap_path), "--swarm", self.swarm,
                                  "--scenario", sc, *self._bus_args(endpoint, "ground")),
-                      token=_process_key(keys, self.swarm, "_ground", "recorder"),
-                      ready=_ready_word)
+                      # its token is swarm/<s>/_recorder/alive, not the API's
+                      # process_alive_key form: wait on its 'ready' line only
+                      token=None, ready=_ready_word)
         urls = dict(self.cfg.mavlink)
         if not self.external:
             base = free_udp_base(len(self.ids))
@@ -303,19 +311,28 @@ class Launch:
                                  *speed, *self._bus_args(endpoint, "sim")),
                       token=None, ready=lambda line: line.startswith('{"vehicles"'))
             urls = {a: f"udpout:127.0.0.1:{base + 10 * k}" for k, a in enumerate(self.ids)}
+        # The agents and bridges have no --speed: their limits are wall-clock seconds, so
+        # scale them to keep their meaning in simulated time (x speed faster data).
+        x = self.cfg.speed
+        agent_speed = ["--stale", repr(self.scenario.safety.stale_s / x)] if x != 1.0 else []
+        bridge_speed = [
+            "--cmd-timeout", repr(BRIDGE_CMD_TIMEOUT_S / x),
+            "--failsafe-timeout", repr(BRIDGE_FAILSAFE_TIMEOUT_S / x),
+            "--rate", repr(min(BRIDGE_RATE_MAX_HZ, BRIDGE_RATE_HZ * x)),
+        ] if x != 1.0 else []
         for agent in self.ids:
             self._add(f"agent-{agent}", "agent",
                       swarm_argv("agent", "--id", agent, "--scenario", sc,
-                                 "--position-source", self.position_source, *speed,
+                                 "--position-source", self.position_source, *agent_speed,
                                  *self._bus_args(endpoint, agent)),
                       token=keys.alive_key(self.swarm, agent), ready=_ready_word)
         alt = self.scenario.altitude_m
         for agent in self.ids:
             self._add(f"bridge-{agent}", "bridge",
                       swarm_argv("bridge", "mavlink", "--id", agent, "--mavlink", urls[agent],
-                                 "--arm", "--takeoff", repr(alt), "--scenario", sc, *speed,
-                                 *self._bus_args(endpoint, agent)),
-                      token=_process_key(keys, self.swarm, agent, "bridge"))
+                                 "--arm", "--takeoff", repr(alt), "--scenario", sc,
+                                 *bridge_speed, *self._bus_args(endpoint, agent)),
+                      token=_bridge_key(self.swarm, agent))
 
     def start_all(self) -> None:
         for proc in self.procs:
@@ -541,7 +558,9 @@ class Launch:
                 if self.ctl is not None and any(p.group == "bridge" for p in self.procs):
                     with contextlib.suppress(Exception):
                         self.send("land")
-                        self.wait_landed(land_timeout)
+                        t_land = time.monotonic()
+                        if self.wait_landed(land_timeout):
+                            self.say(f"all landed in {time.monotonic() - t_land:.1f} s")
             finally:
                 self._stop_everything()
                 for s, h in previous.items():
@@ -583,6 +602,8 @@ class Launch:
             children = [p.child for p in self.procs if p.group in groups]
             codes = stop_all(children, timeout_s=STOP_TIMEOUT_S)
             for name, rc in codes.items():
+                if any(f.startswith(f"{name} ") for f in self.failures):
+                    continue  # already reported (e.g. it died during start-up)
                 if rc not in (0, None, -signal.SIGINT, 130):
                     self.failures.append(f"{name} exited with code {rc} "
                                          f"(log {self.logs_dir / (name + '.log')})")
@@ -622,7 +643,9 @@ class Launch:
 
 
 def _ready_word(line: str) -> bool:
-    return line.split(" ", 1)[0].strip().lower() == "ready"
+    # "ready agent uav1 ..." (agent), "ready: recording ..." (recorder), "ready listen=..."
+    word = line.split(" ", 1)[0].strip().lower()
+    return word in ("ready", "ready:")
 
 
 def _airborne_text(armed: bool, z: float | None) -> str:
@@ -632,6 +655,17 @@ def _airborne_text(armed: bool, z: float | None) -> str:
 def _process_key(keys_mod: Any, swarm: str, name: str, role: str) -> str | None:
     make = getattr(keys_mod, "process_alive_key", None)
     return make(swarm, name, role) if make is not None else None
+
+
+def _bridge_key(swarm: str, agent: str) -> str:
+    from swarm import keys
+
+    key = _process_key(keys, swarm, agent, "bridge")
+    if key is None:  # keys.process_alive_key not there yet: the bridge's own helper
+        from bridges.mavlink import bridge_alive_key
+
+        key = bridge_alive_key(swarm, agent)
+    return key
 
 
 # ------------------------------------------------------------------------------ CLI

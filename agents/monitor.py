@@ -212,10 +212,10 @@ class MonitorModel:
         if len(parts) < 4 or parts[0] != keys.PREFIX or parts[3] != keys.ALIVE:
             return
         name = parts[2]
-        role = parts[4] if len(parts) > 4 else "agent"
-        if name.startswith("_"):
-            self.ground[role] = alive
+        if name.startswith("_"):  # _ground/alive/<role>, or e.g. the recorder's _recorder/alive
+            self.ground[parts[4] if len(parts) > 4 else name[1:]] = alive
             return
+        role = parts[4] if len(parts) > 4 else "agent"
         view = self._view(name)
         if role == "agent":
             view.alive = alive
