@@ -355,8 +355,10 @@ def test_sector_table_matches_per_point_functions() -> None:
             if k < len(secs[i]):
                 th = yaw[i] + secs[i][k].mount_rad
                 np.testing.assert_allclose(
-                    table.margins_m[p, k], fov.margins_m(pos[j], pos[i], th, secs[i][k].vp),
-                    rtol=1e-12, atol=1e-12,
+                    table.margins_m[p, k],
+                    fov.margins_m(pos[j], pos[i], th, secs[i][k].vp),
+                    rtol=1e-12,
+                    atol=1e-12,
                 )
                 assert table.inside[p, k] == fov.in_approx(pos[j], pos[i], th, secs[i][k].vp)
             else:
