@@ -501,26 +501,32 @@ def write_simulation(result: Any, scenario: Any, path: str | os.PathLike[str], *
                      start_ns: int | None = None, status_rate_hz: float = 5.0) -> int:
     """Write a batch simulation in the recording layout; returns the message count.
 
-    result: ``swarm.sim.SimResult`` (t_s (T,), pos_m (T, n, 2), cmd_mps (T, n, 2),
-    margins_m (T, E, 4), inside_sector (T, E), events). Per step and agent: ``uwb``
-    (the true position, err_m = the scenario's σ), ``pose`` (position, velocity from the
-    position difference), ``cmd`` (the step's command, ``nbr_seq`` = the step index of each
-    out-neighbour's pose) and, at ``status_rate_hz``, ``status`` with each link's margins.
+    result: ``swarm.sim.SimResult`` (t_s (T,), pos_m (T, n, 2), vel_mps, cmd_mps (T, n, 2),
+    margins_m (T, E, 4), inside_sector / inside_approx (T, E), energy, events). Per step
+    and agent: ``uwb`` and ``pose`` carry the simulator's *true* position (and velocity),
+    so that the report, which judges every recording from its poses, reproduces the
+    simulator's verdict (computed on true positions) exactly; ``cmd`` the step's command
+    (``nbr_seq`` = the step index of each out-neighbour's pose); at ``status_rate_hz``
+    ``status`` with each link's margins and energy.
     Times: t_ns = start_ns + t_s; log_time = t_ns. Events become foxglove.Log entries.
     """
     import numpy as np
 
     t_s = np.asarray(result.t_s, dtype=np.float64)
     pos = np.asarray(result.pos_m, dtype=np.float64)
+    vel_all = np.asarray(getattr(result, "vel_mps", np.zeros_like(pos)), dtype=np.float64)
     cmd = np.asarray(result.cmd_mps, dtype=np.float64)
     margins = np.asarray(result.margins_m, dtype=np.float64)
     inside = np.asarray(result.inside_sector, dtype=bool)
+    inside_a = np.asarray(getattr(result, "inside_approx", np.all(margins >= 0, axis=-1)),
+                          dtype=bool)
+    energy_all = getattr(result, "energy", None)
     steps, n = pos.shape[0], pos.shape[1]
     ids = scenario.ids
     if len(ids) != n:
         raise ValueError(f"SimResult has {n} agents, scenario {scenario.name!r} has {len(ids)}")
     edges = list(scenario.edges)
-    sectors = list(int(k) for k in scenario.edge_sectors())
+    sectors = [int(k) for k in scenario.edge_sectors()]
     geoms = scenario.sector_geoms()
     radii = [np.asarray(geoms[i][k].vp.radii_m, dtype=np.float64)
              for (i, _), k in zip(edges, sectors, strict=True)]
@@ -538,12 +544,9 @@ def write_simulation(result: Any, scenario: Any, path: str | os.PathLike[str], *
     with open(path, "wb") as f:
         w = RecordingWriter(f, scenario=scenario, swarm=swarm, start_ns=start_ns,
                             extra_metadata={"source": "swarm simulate"})
-        prev_pos = pos[0]
         for k in range(steps):
             t_ns = start_ns + round(t_s[k] * 1e9)
-            dt = float(t_s[k] - t_s[k - 1]) if k > 0 else 0.0
-            vel = (pos[k] - prev_pos) / dt if dt > 0 else np.zeros((n, 2))
-            prev_pos = pos[k]
+            vel = vel_all[k]
             while ev_i < len(events) and events[ev_i].t_s <= t_s[k]:
                 ev = events[ev_i]
                 level = fg.LEVEL_WARNING if ev.kind in ("hold", "stale", "clamp", "collision") \
@@ -577,8 +580,10 @@ def write_simulation(result: Any, scenario: Any, path: str | os.PathLike[str], *
                             target=ids[dst], sector=sectors[e],
                             margins_m=tuple(float(x) for x in m),
                             inside_sector=bool(inside[k, e]),
-                            inside_approx=bool(np.all(m > 0)), in_collision=d < r_c,
-                            energy=_energy(m, radii[e])))
+                            inside_approx=bool(inside_a[k, e]), in_collision=d < r_c,
+                            energy=(min(float(energy_all[k, e]), 1e12)
+                                    if energy_all is not None and np.isfinite(energy_all[k, e])
+                                    else _energy(m, radii[e]))))
                     w.write_message(key[a, "status"], _msgs.AgentStatus(
                         agent=a, t_ns=t_ns, seq=k // status_every, mode="track", hold_reason="",
                         links=tuple(links), loop_hz=float(scenario.control_rate_hz), invalid={},
