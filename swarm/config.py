@@ -236,7 +236,8 @@ class Scenario:
         for i, a in enumerate(self.agents):
             if a.id == agent_id:
                 return i
-        raise KeyError(f"no agent {agent_id!r} in scenario {self.name!r} (agents: {', '.join(self.ids)})")
+        known = ", ".join(self.ids)
+        raise KeyError(f"no agent {agent_id!r} in scenario {self.name!r} (agents: {known})")
 
     def start_positions_m(self) -> np.ndarray:
         """(n, 2) float64, ENU, m."""
@@ -317,6 +318,17 @@ def _positive(v: float) -> str | None:
 
 def _non_negative(v: float) -> str | None:
     return None if v >= 0 else "must be ≥ 0"
+
+
+def _within(low: float, high: float, *, low_open: bool = False) -> _Check:
+    """A check that ``v`` lies in [low, high] (or (low, high] with ``low_open``)."""
+    bracket = "(" if low_open else "["
+
+    def check(v: float) -> str | None:
+        ok = (low < v if low_open else low <= v) and v <= high
+        return None if ok else f"must be in {bracket}{low:g}, {high:g}]"
+
+    return check
 
 
 def _probability(v: float) -> str | None:
@@ -411,7 +423,7 @@ def _sector_set(t: _Table) -> tuple[SectorConfig, ...]:
     mounts = t._get("mount_deg", _REQUIRED)
     if not isinstance(mounts, list) or not mounts:
         raise t.err("mount_deg", f"expected a non-empty list of angles in degrees, got {mounts!r}")
-    beta = t.number("beta_deg", _REQUIRED, lambda v: None if 0 < v <= 180 else "must be in (0, 180]")
+    beta = t.number("beta_deg", _REQUIRED, _within(0, 180, low_open=True))
     radius = t.number("radius_m", _REQUIRED, _positive)
     out = []
     for k, m in enumerate(mounts):
@@ -449,10 +461,8 @@ def parse_scenario(text: str, *, source: str = "<string>", force: bool = False) 
 
     og = root.table("origin")
     origin = Origin(
-        lat_deg=og.number("lat_deg", 0.0, lambda v: None if -90 <= v <= 90 else "must be in [-90, 90]"),
-        lon_deg=og.number(
-            "lon_deg", 0.0, lambda v: None if -180 <= v <= 180 else "must be in [-180, 180]"
-        ),
+        lat_deg=og.number("lat_deg", 0.0, _within(-90, 90)),
+        lon_deg=og.number("lon_deg", 0.0, _within(-180, 180)),
         alt_m=og.number("alt_m", 0.0),
     )
     og.finish()
@@ -536,7 +546,7 @@ def parse_scenario(text: str, *, source: str = "<string>", force: bool = False) 
     wind = WindConfig(
         gust_max_mps=wt.number("gust_max_mps", 0.0, _non_negative),
         mean_mps=(mean[0], mean[1]),
-        rejection=wt.number("rejection", 0.11, lambda v: None if 0 <= v <= 1 else "must be in [0, 1]"),
+        rejection=wt.number("rejection", 0.11, _within(0, 1)),
         correlation_s=wt.number("correlation_s", 3.0, _positive),
     )
     wt.finish()
@@ -585,7 +595,9 @@ def parse_scenario(text: str, *, source: str = "<string>", force: bool = False) 
         elif isinstance(sectors_val, Mapping):
             sectors = _sector_set(_Table(source, at.key("sectors"), sectors_val))
         else:
-            raise at.err("sectors", "expected the name of a [sector_sets.NAME] table or an inline table")
+            raise at.err(
+                "sectors", "expected the name of a [sector_sets.NAME] table or an inline table"
+            )
         at.finish()
         agents.append(AgentConfig(aid, role, (start[0], start[1]), yaw, sectors))
 
@@ -677,10 +689,14 @@ def _check_graph(scenario: Scenario, source: str) -> None:
     try:
         scenario.edge_sectors()
     except fov.SectorAssignmentError as exc:
+        i, j = exc.edge
+        a, b = scenario.agents[i], scenario.agents[j]
         raise ConfigError(
             source,
-            "graph.edges",
-            f"{exc} at the start positions (use --force to load it anyway)",
+            f"graph.edges[{exc.index}]",
+            f"{a.id}>{b.id}: {b.id} at {b.start_pos_m} m is inside none of {a.id}'s sectors "
+            f"(s̃) at the start positions, from {a.id} at {a.start_pos_m} m "
+            "(use --force to load it anyway)",
         ) from None
 
 
@@ -709,7 +725,8 @@ def load_scenario(name_or_path: str | Path, *, force: bool = False) -> Scenario:
     if not resource.is_file():
         known = ", ".join(builtin_scenarios())
         raise ConfigError(text_name, "", f"no built-in scenario of that name (known: {known})")
-    return parse_scenario(resource.read_text(encoding="utf-8"), source=f"{text_name}.toml", force=force)
+    text = resource.read_text(encoding="utf-8")
+    return parse_scenario(text, source=f"{text_name}.toml", force=force)
 
 
 def _fmt(v: float) -> str:

@@ -66,7 +66,7 @@ def check_main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="swarm check", description=check_main.__doc__)
     p.add_argument("scenario", nargs="?", default=None, help="scenario name or TOML file")
     p.add_argument("--edges", help="edge list to check instead, 1-based: '1>2,2>3'")
-    p.add_argument("-n", "--agents", type=int, help="number of agents for --edges without a scenario")
+    p.add_argument("-n", "--agents", type=int, help="agents for --edges without a scenario")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     a = p.parse_args(argv)
     try:

@@ -135,5 +135,5 @@ def test_missing_required() -> None:
 def test_no_such_file_or_name(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="no such scenario file"):
         load_scenario(tmp_path / "nope.toml")
-    with pytest.raises(ConfigError, match="no built-in scenario.*paper"):
+    with pytest.raises(ConfigError, match=r"no built-in scenario.*paper"):
         load_scenario("papr")
