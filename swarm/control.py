@@ -291,38 +291,31 @@ def grid_pairs(pos_m: object, radius_m: float) -> tuple[np.ndarray, np.ndarray]:
     order = np.argsort(key, kind="stable")
     skey = key[order]
     # Neighbour cells in one half plane (plus the own cell): each unordered pair once.
-    firsts: list[np.ndarray] = []
-    seconds: list[np.ndarray] = []
-    for dcx, dcy in ((0, 0), (1, -1), (1, 0), (1, 1), (0, 1)):
-        q = skey + (dcx * width + dcy)
-        lo = np.searchsorted(skey, q, side="left")
-        hi = np.searchsorted(skey, q, side="right")
-        if dcx == 0 and dcy == 0:
-            lo = np.arange(n) + 1  # later members of the own cell only
-        cnt = hi - lo
-        np.maximum(cnt, 0, out=cnt)
-        total = int(cnt.sum())
-        if total == 0:
-            continue
-        a = np.repeat(np.arange(n), cnt)
-        start = np.repeat(lo - (np.cumsum(cnt) - cnt), cnt)
-        b = start + np.arange(total)
-        firsts.append(a)
-        seconds.append(b)
-    if not firsts:
+    # All five offsets are searched in one call: rows of q are (own, +x−y, +x, +x+y, +y).
+    shift = np.array([0, width - 1, width, width + 1, 1], dtype=np.int64)
+    q = (skey[None, :] + shift[:, None]).ravel()
+    lo = np.searchsorted(skey, q, side="left")
+    hi = np.searchsorted(skey, q, side="right")
+    lo[:n] = np.arange(1, n + 1)  # own cell: later members only
+    cnt = hi - lo
+    total = int(cnt.sum())
+    if total == 0:
         return empty
-    ia = order[np.concatenate(firsts)]
-    ib = order[np.concatenate(seconds)]
+    a = np.repeat(np.tile(np.arange(n), 5), cnt)
+    b = np.repeat(lo - (np.cumsum(cnt) - cnt), cnt) + np.arange(total)
+    ia = order[a]
+    ib = order[b]
     d = p[ia] - p[ib]
     d2 = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]
-    keep = d2 < radius_m * radius_m
+    keep = np.flatnonzero(d2 < radius_m * radius_m)
     ia = ia[keep]
     ib = ib[keep]
+    d2 = d2[keep]
     lo_i = np.minimum(ia, ib)
     hi_i = np.maximum(ia, ib)
-    srt = np.lexsort((hi_i, lo_i))
+    srt = np.argsort(lo_i * n + hi_i)
     pairs = np.stack([lo_i[srt], hi_i[srt]], axis=1)
-    return pairs, np.sqrt(d2[keep][srt])
+    return pairs, np.sqrt(d2[srt])
 
 
 # ---------------------------------------------------------------- references

@@ -1,0 +1,887 @@
+"""Batch simulation of a swarm under the FOV control law, in pure numpy.
+
+Models (shared with ``bridges/vehicle.py``):
+
+- :func:`vehicle_step` — each vehicle's own velocity loop: a first-order response
+  (time constant τ) toward the command plus the residual wind, acceleration-limited.
+- :class:`WindModel` — gusty wind as a velocity disturbance: a mean plus a 2-D
+  Ornstein–Uhlenbeck gust (correlation time T, half of it shared by the whole swarm),
+  its magnitude clipped at the configured peak, times the rejection factor of the
+  vehicle's velocity loop (what the loop leaves).
+- :class:`UwbNoise` — a UWB tag's position: Gaussian σ per axis, dropouts (invalid
+  samples), and occasional NLOS bias in a random horizontal direction.
+
+:func:`simulate` runs a scenario: UWB samples at the UWB rate feed each agent's EMA
+filter; at the control rate every agent runs the law (:func:`swarm.control.swarm_command_detail`
+on the filtered positions, as each daemon would on the poses it receives), the command is
+saturated, and the vehicles move. Everything is drawn from one ``numpy.random.Generator``
+seeded by the scenario (or ``seed``), so a run is deterministic.
+
+Link state is judged on the TRUE positions: an edge i→j is held while x_j stays inside s̃
+of its sector (hence inside the true sector). Events are coalesced: one event when a
+condition starts (a condition that returns within EVENT_HOLDOFF_S continues the same
+episode), never one per step; the time series keep every step.
+
+Pure: numpy and the standard library only (plus our own pure ``swarm.control`` and
+``swarm.fov``); no clocks, no I/O.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from swarm import control, fov
+
+__all__ = [
+    "NoiseParams",
+    "SimError",
+    "SimEvent",
+    "SimResult",
+    "SimSetup",
+    "UwbNoise",
+    "WindModel",
+    "WindParams",
+    "setup_from_scenario",
+    "sim_swarm",
+    "simulate",
+    "simulate_setup",
+    "vehicle_step",
+]
+
+#: Swarms up to this size get the exact pairwise minimum distance every step (O(n²) but
+#: cheap); larger ones get it from the spatial grid (exact when below R_c, else +inf).
+EXACT_MIN_DISTANCE_N = 256
+
+#: A condition (link broken, clamp, saturation, pair inside a radius) that returns within
+#: this time of ending continues the same episode: no new event.
+EVENT_HOLDOFF_S = 1.0
+
+
+class SimError(ValueError):
+    """A simulation that cannot be set up; the message names what is wrong."""
+
+
+# ------------------------------------------------------------------- vehicle
+
+
+def vehicle_step(
+    pos_m: np.ndarray,
+    vel_mps: np.ndarray,
+    cmd_mps: np.ndarray,
+    disturbance_mps: np.ndarray,
+    dt_s: float,
+    *,
+    tau_s: float,
+    a_max_mps2: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Advance vehicles by dt_s: v → v + clip(α (cmd + d − v), a_max·dt), x → x + ½(v + v')dt.
+
+    α = 1 − exp(−dt/τ) (exact for the first-order lag over one step with a held target);
+    the change of velocity is limited to a_max·dt in norm. pos_m, vel_mps, cmd_mps,
+    disturbance_mps: (n, d) float64, ENU, m and m/s (d = 2 or 3). Returns new (pos, vel).
+    """
+    if not (dt_s > 0 and tau_s > 0 and a_max_mps2 > 0):
+        raise SimError(
+            f"vehicle_step needs dt_s, tau_s, a_max_mps2 > 0, got {dt_s}, {tau_s}, {a_max_mps2}"
+        )
+    alpha = -math.expm1(-dt_s / tau_s)
+    dv = alpha * (cmd_mps + disturbance_mps - vel_mps)
+    nrm = np.sqrt(np.einsum("ij,ij->i", dv, dv))
+    lim = a_max_mps2 * dt_s
+    over = nrm > lim
+    if np.any(over):
+        dv[over] *= (lim / nrm[over])[:, None]
+    new_vel = vel_mps + dv
+    new_pos = pos_m + 0.5 * (vel_mps + new_vel) * dt_s
+    return new_pos, new_vel
+
+
+# ---------------------------------------------------------------------- wind
+
+
+@dataclass(frozen=True)
+class WindParams:
+    """Wind model parameters (same fields as ``swarm.config.WindConfig``)."""
+
+    gust_max_mps: float = 0.0
+    mean_mps: tuple[float, float] = (0.0, 0.0)
+    rejection: float = 0.11
+    correlation_s: float = 3.0
+
+
+class WindModel:
+    """Gusty wind as the velocity disturbance the vehicles' loops leave, (n, 2) m/s ENU.
+
+    w_i(t) = mean + g_i(t), g_i = √½ (shared OU) + √½ (own OU), each a 2-D
+    Ornstein–Uhlenbeck process with correlation time T and stationary σ = peak/3 per
+    axis; ‖w_i‖ is clipped at ``gust_max_mps`` (the peak, mean included); the result is
+    multiplied by ``rejection``. With gust_max 4.5 m/s and rejection 0.11 the vehicle
+    sees at most ≈0.5 m/s. ``disturbance_mps`` must be called with non-decreasing t_s
+    and a fixed n (the OU state advances by the exact discretisation).
+    """
+
+    def __init__(self, cfg: Any, rng: np.random.Generator) -> None:
+        self.gust_max_mps = float(cfg.gust_max_mps)
+        self.mean_mps = np.array([float(cfg.mean_mps[0]), float(cfg.mean_mps[1])])
+        self.rejection = float(cfg.rejection)
+        self.correlation_s = float(cfg.correlation_s)
+        if not (self.gust_max_mps >= 0 and 0 <= self.rejection <= 1 and self.correlation_s > 0):
+            raise SimError(
+                "wind: need gust_max_mps >= 0, 0 <= rejection <= 1, correlation_s > 0, got "
+                f"{self.gust_max_mps}, {self.rejection}, {self.correlation_s}"
+            )
+        self._rng = rng
+        self._t_s: float | None = None
+        self._shared: np.ndarray | None = None
+        self._own: np.ndarray | None = None
+
+    @property
+    def off(self) -> bool:
+        return self.gust_max_mps == 0.0 or self.rejection == 0.0
+
+    def disturbance_mps(self, t_s: float, n: int) -> np.ndarray:
+        """Residual wind velocity (n, 2) m/s at t_s for n vehicles."""
+        if self.off:
+            return np.zeros((n, 2))
+        sigma = self.gust_max_mps / 3.0
+        if self._own is None or self._t_s is None:
+            self._shared = self._rng.normal(scale=sigma, size=(1, 2))
+            self._own = self._rng.normal(scale=sigma, size=(n, 2))
+            self._t_s = float(t_s)
+        else:
+            if self._own.shape[0] != n:
+                raise SimError(
+                    f"wind: model was started for {self._own.shape[0]} vehicles, got {n}"
+                )
+            dt = float(t_s) - self._t_s
+            if dt < 0:
+                raise SimError(f"wind: time went backwards ({self._t_s} s -> {t_s} s)")
+            if dt > 0:
+                a = math.exp(-dt / self.correlation_s)
+                b = sigma * math.sqrt(1.0 - a * a)
+                assert self._shared is not None
+                self._shared = a * self._shared + b * self._rng.normal(size=(1, 2))
+                self._own = a * self._own + b * self._rng.normal(size=(n, 2))
+                self._t_s = float(t_s)
+        assert self._shared is not None
+        w = self.mean_mps + math.sqrt(0.5) * (self._shared + self._own)
+        mag = np.sqrt(np.einsum("ij,ij->i", w, w))
+        over = mag > self.gust_max_mps
+        if np.any(over):
+            w[over] *= (self.gust_max_mps / mag[over])[:, None]
+        return self.rejection * w
+
+
+# ---------------------------------------------------------------------- UWB
+
+
+@dataclass(frozen=True)
+class NoiseParams:
+    """UWB noise parameters (same fields as ``swarm.config.NoiseConfig``)."""
+
+    rate_hz: float = 50.0
+    sigma_m: float = 0.0
+    dropout: float = 0.0
+    nlos_prob: float = 0.0
+    nlos_bias_m: float = 0.0
+
+
+class UwbNoise:
+    """UWB tag position samples: true + N(0, σ²) per axis (+ NLOS bias), with dropouts.
+
+    With probability ``nlos_prob`` a sample carries an extra ``nlos_bias_m`` in a random
+    horizontal direction (a non-line-of-sight range bias seen as a position error);
+    with probability ``dropout`` a sample is lost (``valid`` False, position NaN).
+    """
+
+    def __init__(self, cfg: Any, rng: np.random.Generator) -> None:
+        self.rate_hz = float(cfg.rate_hz)
+        self.sigma_m = float(cfg.sigma_m)
+        self.dropout = float(cfg.dropout)
+        self.nlos_prob = float(cfg.nlos_prob)
+        self.nlos_bias_m = float(cfg.nlos_bias_m)
+        if not (
+            self.rate_hz > 0
+            and self.sigma_m >= 0
+            and 0 <= self.dropout <= 1
+            and 0 <= self.nlos_prob <= 1
+            and self.nlos_bias_m >= 0
+        ):
+            raise SimError(f"noise: invalid parameters {cfg!r}")
+        self._rng = rng
+
+    def sample(self, true_pos_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Samples of true_pos_m (n, d) (d = 2 or 3, ENU m) -> (pos_m (n, d), valid (n,))."""
+        p = np.asarray(true_pos_m, dtype=np.float64)
+        if p.ndim != 2 or p.shape[1] not in (2, 3):
+            raise SimError(f"true_pos_m: expected shape (n, 2) or (n, 3), got {p.shape}")
+        n = p.shape[0]
+        out = p.copy()
+        if self.sigma_m > 0:
+            out += self._rng.normal(scale=self.sigma_m, size=p.shape)
+        if self.nlos_prob > 0 and self.nlos_bias_m > 0:
+            hit = self._rng.random(n) < self.nlos_prob
+            ang = self._rng.uniform(-math.pi, math.pi, size=n)
+            out[hit, 0] += self.nlos_bias_m * np.cos(ang[hit])
+            out[hit, 1] += self.nlos_bias_m * np.sin(ang[hit])
+        valid = np.ones(n, dtype=bool)
+        if self.dropout > 0:
+            valid = self._rng.random(n) >= self.dropout
+            out[~valid] = np.nan
+        return out, valid
+
+
+# -------------------------------------------------------------------- set-up
+
+
+@dataclass(frozen=True, eq=False)
+class SimSetup:
+    """Everything :func:`simulate_setup` needs, as arrays (n agents, E edges).
+
+    start_pos_m (n,2) ENU m; yaw_rad (n,); edges (E,2) int (i senses j); per edge the
+    assigned sector: offsets_sector_m (E,4,2) (sector frame), radii_m (E,4), mount_rad
+    (E,), beta_rad (E,), radius_m (E,) (the true sector's ρ_s); leaders: agent indices
+    that follow ``reference``; v_max_mps (n,) per-agent speed caps (the law's v_max for
+    followers); attraction_edges (A,2) with attraction_gain (A,).
+    """
+
+    ids: tuple[str, ...]
+    start_pos_m: np.ndarray
+    yaw_rad: np.ndarray
+    edges: np.ndarray
+    offsets_sector_m: np.ndarray
+    radii_m: np.ndarray
+    mount_rad: np.ndarray
+    beta_rad: np.ndarray
+    radius_m: np.ndarray
+    leaders: tuple[int, ...]
+    reference: control.Reference
+    params: control.ControlParams
+    v_max_mps: np.ndarray
+    vehicle_tau_s: float
+    vehicle_a_max_mps2: float
+    noise: Any
+    wind: Any
+    filter_tau_s: float
+    duration_s: float
+    control_rate_hz: float
+    seed: int
+    attraction_edges: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), dtype=np.int64))
+    attraction_gain: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    name: str = "custom"
+
+    @property
+    def n(self) -> int:
+        return len(self.ids)
+
+    def edge_names(self) -> list[str]:
+        return [f"{self.ids[i]}>{self.ids[j]}" for i, j in self.edges.tolist()]
+
+
+def _reference_from_config(ref: Any) -> control.Reference:
+    kind = ref.kind
+    if kind == "cosine":
+        return control.Reference.cosine(
+            amplitude_mps=float(ref.amplitude_mps),
+            omega_radps=2.0 * math.pi / float(ref.period_s),
+            axis=(float(ref.axis[0]), float(ref.axis[1])),
+        )
+    if kind == "constant":
+        return control.Reference.constant((float(ref.vel_mps[0]), float(ref.vel_mps[1])))
+    if kind == "waypoints":
+        return control.Reference.waypoints(ref.waypoints_m, speed_mps=float(ref.speed_mps))
+    raise SimError(f"reference.kind {kind!r} is not one of cosine, constant, waypoints")
+
+
+def setup_from_scenario(
+    scenario: Any,
+    *,
+    duration_s: float | None = None,
+    seed: int | None = None,
+    leader_v_max_mps: float | None = None,
+) -> SimSetup:
+    """Arrays for :func:`simulate_setup` from a ``swarm.config.Scenario``.
+
+    Sectors are assigned at t₀ (MATH.md §2); for a scenario loaded with ``force`` an edge
+    whose target starts in no s̃ gets the sector with the nearest axis (it will be
+    reported broken at t = 0). ``leader_v_max_mps`` caps the leaders' speed (default: the
+    scenario's ``limits.leader_v_max_mps`` if it has one, else ``limits.v_max_mps``).
+    """
+    n = scenario.n
+    pos0 = scenario.start_positions_m()
+    yaw = scenario.yaws_rad()
+    edges = scenario.edges_array()
+    geoms = scenario.sector_geoms()
+    table = fov.sector_table(pos0, yaw, geoms, edges)
+    k = table.choice()
+    if np.any(k < 0):
+        nearest = np.argmin(np.where(table.present, table.axis_error_rad, np.inf), axis=1)
+        k = np.where(k < 0, nearest, k)
+    E = edges.shape[0]
+    off = np.zeros((E, 4, 2))
+    rad = np.zeros((E, 4))
+    mount = np.zeros(E)
+    beta = np.zeros(E)
+    rho = np.zeros(E)
+    for e, (i, _j) in enumerate(edges.tolist()):
+        sg = geoms[i][int(k[e])]
+        off[e] = sg.vp.offsets_m
+        rad[e] = sg.vp.radii_m
+        mount[e] = sg.mount_rad
+        beta[e] = sg.vp.beta_rad
+        rho[e] = sg.vp.radius_m
+    params = scenario.control_params()
+    leaders = tuple(scenario.leader_indices)
+    lv = leader_v_max_mps
+    if lv is None:
+        lv = getattr(scenario.limits, "leader_v_max_mps", None)
+    vmax = np.full(n, params.v_max_mps)
+    if lv is not None:
+        vmax[list(leaders)] = float(lv)
+    att = scenario.attraction
+    return SimSetup(
+        ids=tuple(scenario.ids),
+        start_pos_m=pos0,
+        yaw_rad=yaw,
+        edges=edges,
+        offsets_sector_m=off,
+        radii_m=rad,
+        mount_rad=mount,
+        beta_rad=beta,
+        radius_m=rho,
+        leaders=leaders,
+        reference=_reference_from_config(scenario.reference),
+        params=params,
+        v_max_mps=vmax,
+        vehicle_tau_s=float(scenario.vehicle.tau_s),
+        vehicle_a_max_mps2=float(scenario.vehicle.a_max_mps2),
+        noise=scenario.noise,
+        wind=scenario.wind,
+        filter_tau_s=float(scenario.filter_tau_s),
+        duration_s=float(scenario.duration_s if duration_s is None else duration_s),
+        control_rate_hz=float(scenario.control_rate_hz),
+        seed=int(scenario.seed if seed is None else seed),
+        attraction_edges=np.array([(a.source, a.target) for a in att], dtype=np.int64).reshape(
+            -1, 2
+        ),
+        attraction_gain=np.array([a.k for a in att], dtype=np.float64),
+        name=str(scenario.name),
+    )
+
+
+def sim_swarm(
+    n: int,
+    *,
+    spacing_m: float = 4.0,
+    row_spacing_m: float = 1.9,
+    duration_s: float = 10.0,
+    seed: int = 0,
+    collision: bool = True,
+    noise: Any = None,
+    wind: Any = None,
+    control_rate_hz: float = 50.0,
+    beta_rad: float = math.pi / 2,
+    radius_m: float = 8.0,
+) -> SimSetup:
+    """A synthetic swarm of n agents for benchmarks: a snake through a square grid.
+
+    Agents sit on a grid of ⌈√n⌉ columns, ``spacing_m`` apart along a row and
+    ``row_spacing_m`` between rows (default 1.9 m, inside R_c, so collision avoidance
+    acts between the rows from the start); agent k senses agent k+1 (a
+    chain, which is a stable tree), and the last agent is the leader on the paper's
+    cosine reference. Four sectors per UAV at 0°, 90°, 180°, 270°, each edge using the
+    one facing its target. Default noise/wind: the paper-noisy values (σ = 0.1 m, 5 %
+    dropouts, gusts 4.5 m/s × 0.11).
+    """
+    if n < 2:
+        raise SimError(f"sim_swarm needs n >= 2 agents, got {n}")
+    cols = math.ceil(math.sqrt(n))
+    pos = np.zeros((n, 2))
+    mounts = np.zeros(n - 1)
+    for k in range(n):
+        row, c = divmod(k, cols)
+        col = c if row % 2 == 0 else cols - 1 - c
+        pos[k] = (col * spacing_m, row * row_spacing_m)
+    for k in range(n - 1):
+        d = pos[k + 1] - pos[k]
+        mounts[k] = math.atan2(d[1], d[0])
+    vp = fov.virtual_points(beta_rad, radius_m)
+    edges = np.stack([np.arange(n - 1), np.arange(1, n)], axis=1).astype(np.int64)
+    params = control.ControlParams(collision=collision)
+    return SimSetup(
+        ids=tuple(f"a{k}" for k in range(n)),
+        start_pos_m=pos,
+        yaw_rad=np.zeros(n),
+        edges=edges,
+        offsets_sector_m=np.broadcast_to(vp.offsets_m, (n - 1, 4, 2)).copy(),
+        radii_m=np.broadcast_to(vp.radii_m, (n - 1, 4)).copy(),
+        mount_rad=mounts,
+        beta_rad=np.full(n - 1, beta_rad),
+        radius_m=np.full(n - 1, radius_m),
+        leaders=(n - 1,),
+        reference=control.Reference.cosine(),
+        params=params,
+        v_max_mps=np.full(n, params.v_max_mps),
+        vehicle_tau_s=0.3,
+        vehicle_a_max_mps2=4.0,
+        noise=noise if noise is not None else NoiseParams(50.0, 0.1, 0.05),
+        wind=wind if wind is not None else WindParams(4.5, (0.0, 0.0), 0.11, 3.0),
+        filter_tau_s=0.2,
+        duration_s=duration_s,
+        control_rate_hz=control_rate_hz,
+        seed=seed,
+        name=f"synthetic-{n}",
+    )
+
+
+# -------------------------------------------------------------------- result
+
+
+@dataclass(frozen=True)
+class SimEvent:
+    """Something that started at t_s: kind, the agent concerned, a human-readable detail.
+
+    kinds: "link_broken" (target left s̃ — detail says if it also left the true sector),
+    "sector_lost" (target left the true sector: i cannot see j),
+    "collision_radius" (pair closer than R_c), "collision" (pair closer than r_h),
+    "clamp" (a barrier clamp engaged), "saturation" (speed or accel limit engaged).
+    """
+
+    t_s: float
+    kind: str
+    agent: str
+    detail: str
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"t_s": self.t_s, "kind": self.kind, "agent": self.agent, "detail": self.detail}
+
+
+@dataclass(frozen=True, eq=False)
+class SimResult:
+    """Time series and events of one run (T samples at the control rate, n agents, E edges).
+
+    t_s (T,); pos_m (T,n,2) true positions; vel_mps (T,n,2) true velocities; cmd_mps
+    (T,n,2) saturated commands; est_pos_m (T,n,2) filtered positions; margins_m (T,E,4)
+    on true positions (positive = safe side); inside_sector / inside_approx (T,E) bool
+    on true positions; energy (T,E) Σ_q V^q as the law saw it; clamped (T,E) bool;
+    min_distance_m (T,) smallest pairwise true distance (see EXACT_MIN_DISTANCE_N);
+    events (coalesced). ids and edge names identify rows.
+    """
+
+    t_s: np.ndarray
+    pos_m: np.ndarray
+    vel_mps: np.ndarray
+    cmd_mps: np.ndarray
+    est_pos_m: np.ndarray
+    margins_m: np.ndarray
+    inside_sector: np.ndarray
+    inside_approx: np.ndarray
+    energy: np.ndarray
+    clamped: np.ndarray
+    min_distance_series_m: np.ndarray
+    events: list[SimEvent]
+    ids: tuple[str, ...]
+    edge_names: tuple[str, ...]
+    name: str = ""
+    seed: int = 0
+
+    # -- verdict ---------------------------------------------------------------------
+
+    @property
+    def links_held(self) -> np.ndarray:
+        """(E,) bool: the target stayed inside s̃ (so inside the true sector) throughout."""
+        return np.all(self.inside_approx, axis=0)
+
+    @property
+    def sectors_held(self) -> np.ndarray:
+        """(E,) bool: the target stayed inside the true sector throughout."""
+        return np.all(self.inside_sector, axis=0)
+
+    @property
+    def all_links_held(self) -> bool:
+        return bool(np.all(self.links_held))
+
+    @property
+    def min_margin_m(self) -> float:
+        """Smallest margin over time, edges and the four constraints (m; < 0: s̃ left)."""
+        return float(np.min(self.margins_m)) if self.margins_m.size else math.inf
+
+    @property
+    def min_distance_m(self) -> float:
+        """Smallest pairwise distance over the run (m)."""
+        return (
+            float(np.min(self.min_distance_series_m))
+            if self.min_distance_series_m.size
+            else math.inf
+        )
+
+    @property
+    def max_speed_mps(self) -> float:
+        """Largest commanded speed over the run (m/s)."""
+        c = self.cmd_mps
+        return float(np.sqrt(np.max(c[..., 0] ** 2 + c[..., 1] ** 2))) if c.size else 0.0
+
+    @property
+    def max_ground_speed_mps(self) -> float:
+        """Largest true vehicle speed (command response plus wind) over the run (m/s)."""
+        v = self.vel_mps
+        return float(np.sqrt(np.max(v[..., 0] ** 2 + v[..., 1] ** 2))) if v.size else 0.0
+
+    @property
+    def max_energy(self) -> float:
+        """Largest barrier energy Σ_q V^q the law saw (finite: no blow-up)."""
+        return float(np.max(self.energy)) if self.energy.size else 0.0
+
+    @property
+    def clamp_steps(self) -> int:
+        """Number of (step, edge) samples in which a barrier clamp was engaged."""
+        return int(np.count_nonzero(self.clamped))
+
+    @property
+    def finite(self) -> bool:
+        return bool(np.all(np.isfinite(self.pos_m)) and np.all(np.isfinite(self.cmd_mps)))
+
+    def events_of(self, kind: str) -> list[SimEvent]:
+        return [e for e in self.events if e.kind == kind]
+
+    def summary(self) -> dict[str, Any]:
+        """A JSON-able verdict (min_distance_m is None when no pair came within R_c in a
+        swarm too large for the exact all-pairs minimum)."""
+        md = self.min_distance_m
+        return {
+            "scenario": self.name,
+            "seed": self.seed,
+            "duration_s": float(self.t_s[-1]) if self.t_s.size else 0.0,
+            "links_held": {
+                n: bool(h) for n, h in zip(self.edge_names, self.links_held, strict=True)
+            },
+            "all_links_held": self.all_links_held,
+            "min_margin_m": self.min_margin_m,
+            "min_distance_m": md if math.isfinite(md) else None,
+            "max_speed_mps": self.max_speed_mps,
+            "max_ground_speed_mps": self.max_ground_speed_mps,
+            "max_energy": self.max_energy,
+            "clamp_steps": self.clamp_steps,
+            "finite": self.finite,
+            "events": [e.as_dict() for e in self.events],
+        }
+
+
+# ------------------------------------------------------------------ simulate
+
+
+def _candidate_pairs(
+    pos: np.ndarray, est: np.ndarray, r_c_m: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One grid search serving both the law (estimates) and the truth (true positions).
+
+    With δ = max_i ‖est_i − pos_i‖, any pair closer than R_c in the estimates is closer
+    than R_c + 2δ in truth (triangle inequality), so the pairs found on the true
+    positions with radius R_c + 2δ are complete candidates for both.
+    Returns (candidates (C,2), true pairs within R_c (P,2), their true distances (P,)).
+    """
+    dd = est - pos
+    delta = float(np.sqrt(np.max(dd[:, 0] * dd[:, 0] + dd[:, 1] * dd[:, 1]))) if len(pos) else 0.0
+    cand, cdist = control.grid_pairs(pos, r_c_m + 2.0 * delta + 1e-9)
+    near = cdist < r_c_m
+    return cand, cand[near], cdist[near]
+
+
+def _min_distance(pos: np.ndarray, pdist: np.ndarray, iu: np.ndarray | None) -> float:
+    """Smallest pairwise distance: exact for small swarms, from the grid pairs otherwise."""
+    if iu is not None:
+        d = pos[iu[0]] - pos[iu[1]]
+        return float(np.sqrt(np.min(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])))
+    return float(pdist.min()) if pdist.size else math.inf
+
+
+class _Coalescer:
+    """Turns a boolean condition per item into events at its rising edges.
+
+    A condition that comes back within ``holdoff`` steps of ending belongs to the same
+    episode and gives no new event (a barrier or limiter that flickers on and off from
+    one step to the next would otherwise flood the list); the time series keep every step.
+    """
+
+    def __init__(self, size: int, holdoff: int) -> None:
+        self.active = np.zeros(size, dtype=bool)
+        self.last_on = np.full(size, -(10**9), dtype=np.int64)
+        self.holdoff = holdoff
+
+    def rising(self, cond: np.ndarray, step: int) -> tuple[np.ndarray, np.ndarray]:
+        """(new episodes, items whose condition ended at this step)."""
+        rise = cond & ~self.active
+        fall = np.flatnonzero(~cond & self.active)
+        new = np.flatnonzero(rise & (step - self.last_on > self.holdoff))
+        self.last_on[cond] = step
+        self.active = cond.copy()
+        return new, fall
+
+
+class _PairCoalescer:
+    """Rising edges of a condition on agent pairs (sparse: keys i·n + j), same hold-off."""
+
+    def __init__(self, n: int, holdoff: int) -> None:
+        self.n = n
+        self.active = np.zeros(0, dtype=np.int64)
+        self.last_on: dict[int, int] = {}
+        self.holdoff = holdoff
+
+    def rising(self, pairs: np.ndarray, step: int) -> list[int]:
+        keys = pairs[:, 0] * self.n + pairs[:, 1]
+        new = np.setdiff1d(keys, self.active, assume_unique=True).tolist()
+        out = [k for k in new if step - self.last_on.get(k, -(10**9)) > self.holdoff]
+        for k in keys.tolist():
+            self.last_on[k] = step
+        self.active = keys
+        return out
+
+
+def simulate(
+    scenario: Any,
+    *,
+    duration_s: float | None = None,
+    seed: int | None = None,
+    leader_v_max_mps: float | None = None,
+) -> SimResult:
+    """Simulate a ``swarm.config.Scenario`` (see :func:`setup_from_scenario`)."""
+    return simulate_setup(
+        setup_from_scenario(
+            scenario, duration_s=duration_s, seed=seed, leader_v_max_mps=leader_v_max_mps
+        )
+    )
+
+
+def simulate_setup(setup: SimSetup) -> SimResult:
+    """Run the batch simulation described by ``setup``; deterministic for setup.seed.
+
+    Per control tick (dt = 1/control_rate): the UWB samples due since the last tick
+    feed the EMA filters (dropouts skipped; every agent gets one valid sample at t = 0);
+    the law runs on the filtered positions; commands are saturated per agent (speed cap
+    v_max_mps[i], change a_max·dt); link margins, sector membership and distances are
+    evaluated on the true positions; then the vehicles advance with wind. A collision
+    barrier clamp (a pair inside r_h as the law saw it) shows up as a "collision" event
+    on the true distance.
+    """
+    n = setup.n
+    params = setup.params
+    if setup.control_rate_hz <= 0 or setup.duration_s <= 0:
+        raise SimError(
+            f"{setup.name}: control_rate_hz and duration_s must be > 0, got "
+            f"{setup.control_rate_hz}, {setup.duration_s}"
+        )
+    rng = np.random.default_rng(setup.seed)
+    wind = WindModel(setup.wind, rng)
+    uwb = UwbNoise(setup.noise, rng)
+    filt = control.EmaFilter(setup.filter_tau_s)
+
+    dt_ns = round(1e9 / setup.control_rate_hz)
+    dt_s = dt_ns * 1e-9
+    uwb_ns = round(1e9 / uwb.rate_hz)
+    steps = round(setup.duration_s / dt_s)
+    T = steps + 1
+
+    edges = np.asarray(setup.edges, dtype=np.int64).reshape(-1, 2)
+    E = edges.shape[0]
+    src, dst = edges[:, 0], edges[:, 1]
+    theta = setup.yaw_rad[src] + setup.mount_rad  # yaw is held fixed (as in the paper)
+    c, s = np.cos(theta), np.sin(theta)
+    o = setup.offsets_sector_m
+    off_w = np.empty_like(o)
+    off_w[..., 0] = c[:, None] * o[..., 0] - s[:, None] * o[..., 1]
+    off_w[..., 1] = s[:, None] * o[..., 0] + c[:, None] * o[..., 1]
+    rad = np.ascontiguousarray(setup.radii_m, dtype=np.float64)
+    cos_half = np.cos(setup.beta_rad / 2.0)
+    rho_s = setup.radius_m
+    leaders = np.array(setup.leaders, dtype=np.int64)
+    vmax = np.asarray(setup.v_max_mps, dtype=np.float64)
+    att_e = setup.attraction_edges if setup.attraction_edges.size else None
+    att_g = setup.attraction_gain if setup.attraction_edges.size else None
+    vmax_all = float(vmax.max()) if n else params.v_max_mps
+    # Saturate with the largest cap, then cap each agent at its own v_max.
+    sat_params = (
+        params
+        if vmax_all == params.v_max_mps
+        else control.ControlParams(**{**params.__dict__, "v_max_mps": vmax_all})
+    )
+    per_agent_cap = bool(np.any(vmax != vmax_all))
+
+    pos = np.array(setup.start_pos_m, dtype=np.float64)
+    vel = np.zeros((n, 2))
+    u_prev = np.zeros((n, 2))
+    u_ref = np.zeros((n, 2))
+
+    t_out = np.arange(T) * dt_s
+    pos_out = np.empty((T, n, 2))
+    vel_out = np.empty((T, n, 2))
+    cmd_out = np.empty((T, n, 2))
+    est_out = np.empty((T, n, 2))
+    marg_out = np.empty((T, E, 4))
+    ins_out = np.empty((T, E), dtype=bool)
+    ina_out = np.empty((T, E), dtype=bool)
+    en_out = np.empty((T, E))
+    cl_out = np.empty((T, E), dtype=bool)
+    md_out = np.empty(T)
+
+    events: list[SimEvent] = []
+    ids = setup.ids
+    names = setup.edge_names()
+    hold = max(1, round(EVENT_HOLDOFF_S / dt_s))
+    link_c = _Coalescer(E, hold)
+    sector_c = _Coalescer(E, hold)
+    clamp_c = _Coalescer(E, hold)
+    speed_c = _Coalescer(n, hold)
+    accel_c = _Coalescer(n, hold)
+    coll_soft = _PairCoalescer(n, hold)
+    coll_hard = _PairCoalescer(n, hold)
+    rh = params.r_h_m
+
+    iu = np.triu_indices(n, 1) if 2 <= n <= EXACT_MIN_DISTANCE_N else None
+    next_uwb_ns = 0
+    for k in range(T):
+        t_ns = k * dt_ns
+        t = t_out[k]
+        # --- sensing: UWB samples due by now feed the filters
+        while next_uwb_ns <= t_ns:
+            z, valid = uwb.sample(pos)
+            if next_uwb_ns == 0:
+                z = np.where(valid[:, None], z, pos)  # a first fix for everyone
+                valid = np.ones(n, dtype=bool)
+            est = filt.update(z, next_uwb_ns, valid)
+            next_uwb_ns += uwb_ns
+        # --- control on the estimates
+        for i in leaders.tolist():
+            u_ref[i] = setup.reference.velocity_xy(t, est[i, 0], est[i, 1])
+        cand, pairs, pdist = _candidate_pairs(pos, est, params.r_c_m)
+        terms = control.swarm_command_detail(
+            est,
+            edges,
+            off_w,
+            rad,
+            params,
+            u_ref_mps=u_ref,
+            attraction_edges=att_e,
+            attraction_gain=att_g,
+            pairs=cand,
+            check=False,
+        )
+        u, sp_lim, ac_lim = control.saturate_flags(terms.u_mps, u_prev, dt_s, sat_params)
+        if per_agent_cap:
+            nrm = np.sqrt(u[:, 0] * u[:, 0] + u[:, 1] * u[:, 1])
+            over = nrm > vmax
+            if np.any(over):
+                u[over] *= (vmax[over] / nrm[over])[:, None]
+                sp_lim = sp_lim | over
+        u_prev = u
+        # --- truth: link geometry and distances
+        diff = (pos[src][:, None, :] + off_w) - pos[dst][:, None, :]
+        d = np.sqrt(diff[..., 0] * diff[..., 0] + diff[..., 1] * diff[..., 1])
+        marg = d - rad
+        marg[:, 0] = -marg[:, 0]
+        r = pos[dst] - pos[src]
+        dist = np.sqrt(r[:, 0] * r[:, 0] + r[:, 1] * r[:, 1])
+        ins = (dist <= rho_s) & ((r[:, 0] * c + r[:, 1] * s) >= dist * cos_half)
+        ina = np.all(marg >= 0.0, axis=1)
+        md = _min_distance(pos, pdist, iu)
+
+        pos_out[k] = pos
+        vel_out[k] = vel
+        cmd_out[k] = u
+        est_out[k] = est
+        marg_out[k] = marg
+        ins_out[k] = ins
+        ina_out[k] = ina
+        en_out[k] = terms.energy
+        cl_out[k] = terms.clamped
+        md_out[k] = md
+
+        # --- events (rising edges only)
+        rise, _ = link_c.rising(~ina, k)
+        for e in rise.tolist():
+            q = int(np.argmin(marg[e]))
+            also = "" if ins[e] else "; also outside the true sector"
+            events.append(
+                SimEvent(
+                    float(t), "link_broken", ids[src[e]],
+                    f"{names[e]}: target left s̃ (q{q + 1} margin {marg[e, q]:.3f} m){also}",
+                )
+            )  # fmt: skip
+        rise, _ = sector_c.rising(~ins, k)
+        for e in rise.tolist():
+            events.append(
+                SimEvent(
+                    float(t), "sector_lost", ids[src[e]],
+                    f"{names[e]}: target outside the true sector (distance {dist[e]:.2f} m)",
+                )
+            )  # fmt: skip
+        rise, _ = clamp_c.rising(terms.clamped, k)
+        for e in rise.tolist():
+            events.append(SimEvent(float(t), "clamp", ids[src[e]], f"{names[e]}: barrier clamp"))
+        for name, coal, flag in (("speed", speed_c, sp_lim), ("accel", accel_c, ac_lim)):
+            rise, _ = coal.rising(flag, k)
+            for i in rise.tolist():
+                events.append(SimEvent(float(t), "saturation", ids[i], f"{name} limit"))
+        if pairs.shape[0] or coll_soft.active.size:
+            for key in coll_soft.rising(pairs, k):
+                a, b = divmod(key, n)
+                dd = float(np.hypot(*(pos[a] - pos[b])))
+                events.append(
+                    SimEvent(
+                        float(t), "collision_radius", ids[a], f"{ids[a]}-{ids[b]} at {dd:.2f} m"
+                    )
+                )
+            hard = pairs[pdist < rh] if pairs.shape[0] else pairs
+            for key in coll_hard.rising(hard, k):
+                a, b = divmod(key, n)
+                dd = float(np.hypot(*(pos[a] - pos[b])))
+                events.append(
+                    SimEvent(
+                        float(t), "collision", ids[a], f"{ids[a]}-{ids[b]} at {dd:.2f} m < r_h"
+                    )
+                )
+
+        # --- physics
+        if k < steps:
+            dist_w = wind.disturbance_mps(float(t), n)
+            pos, vel = vehicle_step(
+                pos,
+                vel,
+                u,
+                dist_w,
+                dt_s,
+                tau_s=setup.vehicle_tau_s,
+                a_max_mps2=setup.vehicle_a_max_mps2,
+            )
+
+    return SimResult(
+        t_s=t_out,
+        pos_m=pos_out,
+        vel_mps=vel_out,
+        cmd_mps=cmd_out,
+        est_pos_m=est_out,
+        margins_m=marg_out,
+        inside_sector=ins_out,
+        inside_approx=ina_out,
+        energy=en_out,
+        clamped=cl_out,
+        min_distance_series_m=md_out,
+        events=events,
+        ids=tuple(ids),
+        edge_names=tuple(names),
+        name=setup.name,
+        seed=setup.seed,
+    )
+
+
+def edge_table(result: SimResult) -> Sequence[tuple[str, bool, float]]:
+    """(edge name, held, smallest margin in m) per edge, for printing."""
+    mins = result.margins_m.min(axis=(0, 2)) if result.margins_m.size else np.zeros(0)
+    return [
+        (nm, bool(h), float(m))
+        for nm, h, m in zip(result.edge_names, result.links_held, mins, strict=True)
+    ]

@@ -1,0 +1,169 @@
+"""Unit tests of swarm/sim.py: vehicle, wind and UWB models; determinism; the paper
+scenarios hold; a leader faster than the followers is reported as broken links."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from swarm import fov, sim
+from swarm.config import load_scenario
+
+
+@pytest.fixture(scope="module")
+def paper():
+    return load_scenario("paper")
+
+
+@pytest.fixture(scope="module")
+def paper_noisy():
+    return load_scenario("paper-noisy")
+
+
+# -------------------------------------------------------------------- models
+
+
+def test_vehicle_first_order_response_and_accel_limit():
+    tau, dt = 0.3, 0.01
+    pos = np.zeros((1, 2))
+    vel = np.zeros((1, 2))
+    cmd = np.array([[0.5, 0.0]])
+    for _ in range(30):
+        pos, vel = sim.vehicle_step(
+            pos, vel, cmd, np.zeros((1, 2)), dt, tau_s=tau, a_max_mps2=100.0
+        )
+    assert vel[0, 0] == pytest.approx(0.5 * (1 - math.exp(-0.3 / tau)), rel=1e-12)
+    # trapezoidal position integral of the exact exponential (to O(dt²))
+    exact = 0.5 * (0.3 - tau * (1 - math.exp(-0.3 / tau)))
+    assert pos[0, 0] == pytest.approx(exact, rel=1e-3)
+    # accel-limited: Δv ≤ a_max·dt per step, and wind adds to the target
+    vel = np.zeros((1, 2))
+    for _ in range(10):
+        old = vel.copy()
+        pos, vel = sim.vehicle_step(
+            pos, vel, np.array([[3.0, 0.0]]), np.array([[0.0, 0.4]]), dt, tau_s=0.05, a_max_mps2=2.0
+        )
+        assert np.linalg.norm(vel - old) <= 2.0 * dt * (1 + 1e-12)
+    with pytest.raises(ValueError, match="tau_s"):
+        sim.vehicle_step(pos, vel, cmd, cmd, dt, tau_s=0.0, a_max_mps2=1.0)
+
+
+def test_wind_peak_after_rejection_and_gustiness():
+    cfg = sim.WindParams(gust_max_mps=4.5, mean_mps=(1.0, 0.0), rejection=0.11, correlation_s=3.0)
+    w = sim.WindModel(cfg, np.random.default_rng(2))
+    series = np.stack([w.disturbance_mps(k * 0.05, 4) for k in range(6000)])  # 300 s
+    mag = np.linalg.norm(series, axis=-1)
+    assert mag.max() <= 4.5 * 0.11 * (1 + 1e-12)
+    assert mag.max() >= 0.8 * 4.5 * 0.11  # gusts do reach close to the peak
+    assert series[..., 0].std() > 0.05  # and vary
+    # correlated over ~T, not white: lag-1 autocorrelation at 0.05 s is high
+    x = series[:, 0, 1] - series[:, 0, 1].mean()
+    assert (x[1:] @ x[:-1]) / (x @ x) > 0.9
+    calm = sim.WindModel(sim.WindParams(), np.random.default_rng(0))
+    assert np.all(calm.disturbance_mps(0.0, 3) == 0)
+    with pytest.raises(ValueError, match="backwards"):
+        w.disturbance_mps(1.0, 4)
+
+
+def test_uwb_noise_sigma_dropout_and_nlos():
+    rng = np.random.default_rng(4)
+    u = sim.UwbNoise(sim.NoiseParams(50.0, 0.1, 0.05), rng)
+    true = np.tile([[1.0, 2.0, 5.0]], (20000, 1))
+    z, valid = u.sample(true)
+    assert abs(1 - valid.mean() - 0.05) < 0.01
+    assert np.all(np.isnan(z[~valid]))
+    err = z[valid] - true[valid]
+    np.testing.assert_allclose(err.std(axis=0), 0.1, rtol=0.05)
+    nl = sim.UwbNoise(sim.NoiseParams(50.0, 0.0, 0.0, nlos_prob=0.2, nlos_bias_m=0.5), rng)
+    z, valid = nl.sample(true)
+    off = np.linalg.norm(z[:, :2] - true[:, :2], axis=1)
+    assert valid.all() and abs((off > 0.49).mean() - 0.2) < 0.02
+    assert set(np.round(off, 9)) <= {0.0, 0.5}
+
+
+# --------------------------------------------------------------- simulation
+
+
+def test_simulation_is_deterministic_for_a_seed(paper_noisy):
+    a = sim.simulate(paper_noisy, duration_s=8.0)
+    b = sim.simulate(paper_noisy, duration_s=8.0)
+    c = sim.simulate(paper_noisy, duration_s=8.0, seed=99)
+    assert a.pos_m.tobytes() == b.pos_m.tobytes()
+    assert a.cmd_mps.tobytes() == b.cmd_mps.tobytes()
+    assert a.events == b.events
+    assert a.pos_m.tobytes() != c.pos_m.tobytes()
+
+
+def test_paper_holds_all_links_for_90_s(paper):
+    r = sim.simulate(paper)
+    assert r.t_s[-1] == pytest.approx(90.0)
+    assert r.links_held.tolist() == [True, True, True]
+    assert r.sectors_held.all()
+    assert r.finite and r.min_margin_m > 0.1
+    assert r.clamp_steps == 0 and r.max_energy < 1.0  # no barrier blow-up
+    assert r.max_speed_mps <= paper.limits.v_max_mps + 1e-9
+    assert not r.events_of("link_broken") and not r.events_of("collision")
+    # the leader really moved: the cosine (A/ω ≈ 4.8 m swing in y)
+    lead = paper.leader_indices[0]
+    assert np.ptp(r.pos_m[:, lead, 1]) > 8.0
+
+
+def test_paper_noisy_holds_with_the_filter(paper_noisy):
+    r = sim.simulate(paper_noisy)
+    assert paper_noisy.noise.sigma_m == pytest.approx(0.1) and paper_noisy.filter_tau_s > 0
+    assert r.links_held.all() and r.finite and r.min_margin_m > 0
+    assert not r.events_of("collision")
+    # the noise and the wind were really there
+    err = np.linalg.norm(r.est_pos_m - r.pos_m, axis=-1)
+    assert err.mean() > 0.01
+    assert r.max_ground_speed_mps > 0
+
+
+def test_fast_leader_is_reported_as_broken_link(paper):
+    fast = paper.with_changes(reference=dataclasses.replace(paper.reference, amplitude_mps=5.0))
+    r = sim.simulate(fast, duration_s=30.0, leader_v_max_mps=6.0)
+    assert r.finite and np.all(np.isfinite(r.margins_m))
+    assert not r.links_held.all()
+    broken = r.events_of("link_broken")
+    assert broken and "uav3>uav4" in broken[0].detail
+    assert r.summary()["all_links_held"] is False
+    # events are coalesced: far fewer than the broken steps
+    assert len(broken) < np.count_nonzero(~r.inside_approx) / 20
+    lead = paper.leader_indices[0]
+    speeds = np.linalg.norm(r.cmd_mps, axis=-1)
+    assert speeds[:, lead].max() > 4.5  # the leader flew faster than the followers may
+    assert np.delete(speeds, lead, axis=1).max() <= paper.limits.v_max_mps + 1e-9
+
+
+def test_truth_geometry_matches_fov(paper):
+    r = sim.simulate(paper, duration_s=3.0)
+    geoms = paper.sector_geoms()
+    ks = paper.edge_sectors()
+    for e, (i, j) in enumerate(paper.edges):
+        sg = geoms[i][ks[e]]
+        th = paper.agents[i].yaw_rad + sg.mount_rad
+        for t in (0, 70, 150):
+            pi, pj = r.pos_m[t, i], r.pos_m[t, j]
+            np.testing.assert_allclose(
+                r.margins_m[t, e], fov.margins_m(pj, pi, th, sg.vp), atol=1e-9
+            )
+            assert r.inside_sector[t, e] == fov.in_sector(
+                pj, pi, th, sg.vp.beta_rad, sg.vp.radius_m
+            )
+
+
+def test_synthetic_swarm_with_collision_avoidance():
+    setup = sim.sim_swarm(30, duration_s=3.0, seed=3)
+    r = sim.simulate_setup(setup)
+    assert r.pos_m.shape == (151, 30, 2) and r.margins_m.shape == (151, 29, 4)
+    assert r.finite and r.links_held.all()
+    assert r.events_of("collision_radius")  # rows 1.9 m apart: avoidance acts
+    assert r.min_distance_m > setup.params.r_h_m
+    # the grid-based minimum of a large swarm agrees with the exact one below R_c
+    big = sim.simulate_setup(sim.sim_swarm(300, duration_s=0.2))
+    assert big.min_distance_m == pytest.approx(1.9, abs=0.2)
+    with pytest.raises(ValueError, match="n >= 2"):
+        sim.sim_swarm(1)
