@@ -773,6 +773,10 @@ def _run_live(ns: argparse.Namespace, model: MonitorModel, feed: _Feed, ctl: Any
     period_s = 1.0 / ns.refresh
 
     def view() -> Any:
+        # The real terminal size, each frame: rich would believe a stale COLUMNS/LINES
+        # from the environment (inherited by tmux, pytest) over the terminal.
+        with contextlib.suppress(OSError):
+            console.size = os.get_terminal_size(sys.stdout.fileno())
         size = console.size
         return render(model, time.monotonic(), width=size.width, height=size.height,
                       prompt=commands.prompt, footer=footer)
