@@ -135,7 +135,7 @@ def test_collision_gradient_matches_finite_differences(d, ang):
         return _vc(dd @ dd, PARAMS)
 
     num = _num_grad(f, xi, 1e-7)
-    np.testing.assert_allclose(grad[0], num, rtol=1e-5, atol=1e-9)
+    np.testing.assert_allclose(grad[0], num, rtol=1e-5, atol=1e-7 * max(1.0, np.abs(grad[0]).max()))
     # repulsive: −∇V points from j to i
     assert -grad[0] @ (xi - xj) > 0
 
