@@ -72,6 +72,7 @@ from bridges._mav import (
     load_signing_key,
     mavlink2,
     ned_to_enu,
+    parse_datagram,
     px4_mode_name,
     result_name,
     yaw_enu_to_ned,
@@ -222,6 +223,7 @@ class MavlinkBridge:
         except (OSError, ValueError) as err:
             raise BridgeError(f"cannot open MAVLink connection {config.url!r}: {err}") from err
         self.mav = self.conn.mav
+        self._udp = isinstance(self.conn, mavutil.mavudp)
         self.mav.robust_parsing = True
         if config.signing_key is not None:
             self.conn.setup_signing(config.signing_key, sign_outgoing=True,
@@ -300,6 +302,9 @@ class MavlinkBridge:
                     time.sleep(min(timeout_s, 0.001))
             else:
                 time.sleep(min(timeout_s, 0.001))
+        if self._udp:
+            self._poll_udp()
+            return
         for _ in range(1000):  # bounded: never starve the setpoint stream
             try:
                 msg = self.conn.recv_msg()
@@ -310,6 +315,24 @@ class MavlinkBridge:
             if msg is None:
                 return
             if self.counters.note(msg):
+                try:
+                    self._handle(msg)
+                except (ValueError, TypeError, OverflowError) as err:
+                    self.counters.malformed += 1
+                    log.warning("bad %s ignored: %s", msg.get_type(), err)
+
+    def _poll_udp(self) -> None:
+        # One datagram is a whole number of packets: parse each on its own so garbage in
+        # one cannot swallow the next (a stream parser would carry it over).
+        for _ in range(1000):
+            try:
+                data = self.conn.recv()
+            except OSError as err:
+                log.debug("receive error: %s", err)
+                return
+            if not data:
+                return
+            for msg in parse_datagram(self.mav, data, self.counters):
                 try:
                     self._handle(msg)
                 except (ValueError, TypeError, OverflowError) as err:
@@ -511,8 +534,6 @@ class MavlinkBridge:
                 return
             if time.monotonic() > end:
                 raise BridgeError(f"take-off to {alt_m:g} m not reached (altitude {alt})")
-            if not self.tel.armed and time.monotonic() - self._t_start > 1.0 and alt is not None:
-                yield  # HEARTBEAT may lag the arm ACK; the deadline bounds the wait
             yield
 
     def _start_stream(self) -> None:
