@@ -670,10 +670,13 @@ def run_agent(
         return cb
 
     with busmod.Bus.open(bus_options) as bus:
-        # cmd and pose are reliable (the bridge and replay must get every one); status is
-        # latest-wins and may drop under congestion.
-        pub_cmd = bus.publisher(keys.agent_key(sw, agent_id, "cmd"), reliable=True)
-        pub_pose = bus.publisher(keys.agent_key(sw, agent_id, "pose"), reliable=True)
+        # cmd and pose are reliable (the bridge and replay must get every one) and express
+        # (sent at once, not batched: small messages at 50 Hz where latency matters);
+        # status is latest-wins and may drop under congestion.
+        pub_cmd = bus.publisher(keys.agent_key(sw, agent_id, "cmd"), reliable=True, express=True)
+        pub_pose = bus.publisher(
+            keys.agent_key(sw, agent_id, "pose"), reliable=True, express=True
+        )
         pub_status = bus.publisher(keys.agent_key(sw, agent_id, "status"), reliable=False)
         subs = [
             bus.subscribe(keys.agent_key(sw, agent_id, "state"), VehicleState, enqueue("state")),
