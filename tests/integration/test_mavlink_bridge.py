@@ -111,7 +111,7 @@ def test_ardupilot_signed_flight_watchdog_and_sigkill(tmp_path: Path, zenoh_endp
                 relay.to_bridge(fake_hb)
             x0, y0, _ = st.local_pos_m
             # velocity tracking: ENU (1, -0.5, 0) -> east grows, north shrinks
-            t_last = _fly_leg(pub := bus.publisher(agent_key("paper", "uav1", "cmd"),
+            t_last = _fly_leg(bus.publisher(agent_key("paper", "uav1", "cmd"),
                                                    reliable=True), "uav1", (1.0, -0.5, 0.0), 1.6)
             st = watch1.latest()
             assert st.mode == "GUIDED", "unsigned LAND must not be obeyed"
