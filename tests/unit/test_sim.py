@@ -167,3 +167,14 @@ def test_synthetic_swarm_with_collision_avoidance():
     assert big.min_distance_m == pytest.approx(1.9, abs=0.2)
     with pytest.raises(ValueError, match="n >= 2"):
         sim.sim_swarm(1)
+
+
+def test_bench_core_reports_every_figure(capsys):
+    from swarm import bench
+
+    ctl = bench.bench_control([1], quick=True)
+    assert ctl[0]["k"] == 1 and ctl[0]["controller_step_us"] > 0 and ctl[0]["agent_command_us"] > 0
+    rows = bench.bench_sim([4], quick=True)
+    assert rows[0]["n"] == 4 and rows[0]["agent_steps_per_s"] > 0
+    bench._print_table({"control": ctl, "sim": rows, "sim_cost_growth_100_to_1000": None})
+    assert "agent-steps/s" in capsys.readouterr().out
