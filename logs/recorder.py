@@ -104,6 +104,12 @@ class _KeyRoute:
     channel_id: int = 0  # 0: not yet registered
     raw_json: int = 0
     raw_octets: int = 0
+    valid: int = 0
+    invalid: int = 0
+    derive: bool = False
+    # msgspec decoder of the key's type: the same struct type, so the same validation as
+    # swarm.messages.decode (whose MessageError text is produced on the slow path only)
+    decoder: Any = None
 
 
 @dataclass
@@ -143,7 +149,7 @@ class RecordingWriter:
         self._w = McapWriter(stream, chunk_size_bytes=chunk_size_bytes,
                              library=f"fovswarm {_version('fovswarm')}")
         self._w.start()
-        self.stats = RecordStats()
+        self._stats = RecordStats()
         self._routes: dict[str, _KeyRoute] = {}
         self._schema_ids: dict[str, int] = {}
         self._derived_channels: dict[str, int] = {}
@@ -169,6 +175,14 @@ class RecordingWriter:
         return self._w.message_count
 
     @property
+    def stats(self) -> RecordStats:
+        """Counts so far (valid and invalid per key, unknown keys, derived, dropped)."""
+        st = self._stats
+        st.valid = {k: r.valid for k, r in self._routes.items() if r.valid}
+        st.invalid = {k: r.invalid for k, r in self._routes.items() if r.invalid}
+        return st
+
+    @property
     def pending(self) -> bool:
         """Messages in the open chunk (not yet on disk)."""
         return self._w.pending_messages
@@ -188,8 +202,37 @@ class RecordingWriter:
                 route = _KeyRoute(parts.kind, cls)
             except _keys.KeyFormatError:
                 route = _KeyRoute(None, None)
+            if route.cls is not None:
+                route.decoder = msgspec.json.Decoder(route.cls)
+                route.derive = self._deriver is not None and route.kind in _DERIVED_KINDS
             self._routes[key] = route
         return route
+
+    def write_batch(self, items: Sequence[tuple[int, str, bytes]] | Any) -> int:
+        """Record ``(log_time_ns, key, payload)`` samples in order; the recorder's hot path.
+
+        Same result as :meth:`write_sample` for each; returns how many were written.
+        Raises OSError from the file (disk full).
+        """
+        routes = self._routes
+        add = self._w.add_message
+        max_len = _msgs.MAX_PAYLOAD
+        n = 0
+        for t_ns, key, payload in items:
+            n += 1
+            route = routes.get(key)
+            if route is None or route.decoder is None or route.derive or route.channel_id == 0 \
+                    or len(payload) > max_len:
+                self.write_sample(key, payload, t_ns)
+                continue
+            try:
+                msg = route.decoder.decode(payload)
+            except (msgspec.ValidationError, msgspec.DecodeError):
+                self.write_sample(key, payload, t_ns)  # slow path: error text, raw channel
+                continue
+            add(route.channel_id, t_ns, msg.t_ns, msg.seq, payload)
+            route.valid += 1
+        return n
 
     def write_sample(self, key: str, payload: bytes, log_time_ns: int) -> None:
         """Record one sample; valid ones on the key's typed channel, others raw (counted).
@@ -199,13 +242,13 @@ class RecordingWriter:
         route = self._route(key)
         cls = route.cls
         if cls is None:
-            self.stats.unknown[key] = self.stats.unknown.get(key, 0) + 1
+            self._stats.unknown[key] = self._stats.unknown.get(key, 0) + 1
             self._write_raw(route, key, payload, log_time_ns, "unknown key")
             return
         try:
             msg = _msgs.decode(cls, payload)
         except _msgs.MessageError as err:
-            self.stats.invalid[key] = self.stats.invalid.get(key, 0) + 1
+            route.invalid += 1
             self._write_raw(route, key, payload, log_time_ns, str(err))
             return
         cid = route.channel_id
@@ -214,8 +257,8 @@ class RecordingWriter:
             cid = route.channel_id = self._w.add_channel(key, "json", sid,
                                                          {"kind": route.kind or ""})
         self._w.add_message(cid, log_time_ns, msg.t_ns, msg.seq, payload)
-        self.stats.valid[key] = self.stats.valid.get(key, 0) + 1
-        if self._deriver is not None and route.kind in _DERIVED_KINDS:
+        route.valid += 1
+        if route.derive and self._deriver is not None:
             self.write_derived(self._deriver.on_message(route.kind, msg, log_time_ns))
 
     def write_message(self, key: str, msg: msgspec.Struct, log_time_ns: int) -> None:
@@ -231,7 +274,7 @@ class RecordingWriter:
                 cid = self._derived_channels[topic] = self._w.add_channel(
                     topic, "json", sid, {"fovswarm.derived": "true"})
             self._w.add_message(cid, t_ns, t_ns, 0, data)
-            self.stats.derived += 1
+            self._stats.derived += 1
 
     def log_event(self, t_ns: int, level: int, text: str, name: str) -> None:
         """A foxglove.Log event on /foxglove/log (e.g. a simulation event)."""
@@ -286,7 +329,7 @@ class Recorder:
 
     def _on_sample(self, key: str, payload: bytes) -> None:  # zenoh thread
         if len(self._queue) >= _MAX_QUEUE:
-            self._writer.stats.dropped += 1
+            self._writer._stats.dropped += 1
             return
         self._queue.append((time.time_ns(), key, payload))
 
@@ -306,13 +349,13 @@ class Recorder:
     def drain(self) -> int:
         """Write everything queued so far; returns how many samples were written."""
         q = self._queue
-        write = self._writer.write_sample
-        n = 0
-        while q:
-            t_ns, key, payload = q.popleft()
-            write(key, payload, t_ns)
-            n += 1
-        return n
+        pop = q.popleft
+
+        def items() -> Any:
+            while q:
+                yield pop()
+
+        return self._writer.write_batch(items())
 
     def run(self) -> None:
         """Record until :attr:`stop` is set; then drain and return (finish is the caller's).
