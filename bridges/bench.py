@@ -124,13 +124,19 @@ def run_case(n: int, *, rate_hz: float = 50.0, window_s: float = 5.0) -> dict[st
         "window_s": round(wall, 3),
         "setpoints": int(intervals.size + len(arrivals)),
         "vehicles_streaming": len(arrivals),
-        "interval_p50_ms": round(float(np.percentile(intervals, 50)), 3) if intervals.size else None,
-        "interval_p99_ms": round(float(np.percentile(intervals, 99)), 3) if intervals.size else None,
+        "interval_p50_ms": _pct(intervals, 50),
+        "interval_p99_ms": _pct(intervals, 99),
         "jitter_p99_ms": (round(float(np.percentile(np.abs(intervals - period_ms), 99)), 3)
                           if intervals.size else None),
         "bridge_cpu_mean_pct": round(100 * float(np.mean(cpu)), 2),
         "bridge_cpu_max_pct": round(100 * float(np.max(cpu)), 2),
     }
+
+
+def _pct(values: Any, q: float) -> float | None:
+    import numpy as np
+
+    return round(float(np.percentile(values, q)), 3) if len(values) else None
 
 
 def main(argv: Sequence[str] | None = None) -> int:
