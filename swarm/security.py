@@ -608,9 +608,11 @@ def init_keys(
         raise SecurityError(f"days must be an integer in 1..3650, got {days!r}")
     roles = _parse_roles(agents, grounds, routers, sims)
     hosts = dict(hosts or {})
-    for name in hosts:
+    for name, extra in hosts.items():
         if name not in roles:
             raise SecurityError(f"--san {name}=...: {name!r} is not a role ({', '.join(roles)})")
+        for host in extra:
+            _san_entry(host, f"role {name!r} SAN")  # refuse before anything is written
     for endpoint in connect:
         _check_tls_endpoint(endpoint, "connect")
     if key_type not in KEY_TYPES:
