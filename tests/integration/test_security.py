@@ -313,3 +313,30 @@ def test_secure_configs_refuse_plain_tcp_endpoints(keyset: KeySet) -> None:
     bad = replace(opts, listen=(f"tcp/127.0.0.1:{free_port()}",))
     with pytest.raises(BusError, match="tcp"):
         Bus.open(bad).close()
+
+
+def test_peers_that_meet_through_one_node_mesh_and_still_enforce(keyset: KeySet) -> None:
+    """`swarm up --secure` without a router: every process connects to the launcher's
+    endpoint only; the role configs make each peer listen on an ephemeral loopback TLS
+    port so gossip lets the peers connect to each other (zenoh peers do not relay between
+    peers). Each receiving peer then checks the sender's certificate itself."""
+    hub_ep = _tls()
+    with contextlib.ExitStack() as stack:
+        def peer(role: str, **kw: tuple[str, ...]) -> Bus:
+            return stack.enter_context(Bus.open(secure_bus_options(keyset.out_dir, role, **kw)))
+
+        hub = peer("ground", listen=(hub_ep,))
+        uav3 = peer("uav3", connect=(hub_ep,))
+        agent = Inbox()
+        uav3.subscribe_raw(keys.swarm_glob(SWARM), agent)
+        hub_inbox = Inbox()
+        hub.subscribe_raw(keys.swarm_glob(SWARM), hub_inbox)
+        uav1 = peer("uav1", connect=(hub_ep,))
+        uav2 = peer("uav2", connect=(hub_ep,))
+        _until_delivered(uav1, keys.agent_key(SWARM, "uav1", "pose"), (agent, hub_inbox))
+        own = keys.agent_key(SWARM, "uav2", "pose")
+        _until_delivered(uav2, own, (agent, hub_inbox))
+        # uav3 heard uav1 and uav2 over direct transports, not through the hub.
+        assert len(uav3.peers()) >= 3
+        _forge_then_sentinel(uav2, [keys.agent_key(SWARM, "uav1", "pose")], own, (agent,))
+        assert not [k for k, p in agent.items if p.startswith(b"forged")]
