@@ -532,11 +532,9 @@ class Recording:
         op, length = _OPLEN.unpack_from(buf, off)
         if op != Opcode.CHUNK or off + 9 + length > len(buf):
             raise McapFormatError(self.path, f"no chunk record at offset {off} (corrupt index)")
-        body = memoryview(buf)[off + 9:off + 9 + length]
-        try:
-            _, _, records = _decompress_chunk(body, self.path, off)
-        finally:
-            body.release()
+        # a copy of the compressed bytes: no view of the mmap may outlive this call
+        body = buf[off + 9:off + 9 + length]
+        _, _, records = _decompress_chunk(body, self.path, off)
         return _chunk_messages(records, self.path, off)
 
 

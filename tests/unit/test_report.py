@@ -1,0 +1,171 @@
+"""The report (and the MCAP layout behind it) on simulations and on crafted recordings."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from logs import report
+from logs._mcapio import McapFormatError, open_recording
+from logs.recorder import RecordingWriter, recover, write_simulation
+from logs.replay import iter_replay
+from swarm import keys
+from swarm.config import load_scenario
+from swarm.messages import Uwb, encode
+from swarm.sim import simulate
+
+T0 = 1_700_000_000_000_000_000
+
+
+@pytest.fixture(scope="module")
+def paper_sim(tmp_path_factory: pytest.TempPathFactory) -> tuple[object, Path]:
+    sc = load_scenario("paper")
+    result = simulate(sc)
+    path = tmp_path_factory.mktemp("sim") / "paper.mcap"
+    write_simulation(result, sc, path, start_ns=T0)
+    return result, path
+
+
+def test_report_verdict_agrees_with_simulate_paper(paper_sim: tuple[object, Path],
+                                                   tmp_path: Path,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    result, path = paper_sim
+    rc = report.main([str(path), "--json", "--out", str(tmp_path / "fig")])
+    assert rc == 0
+    v = json.loads(capsys.readouterr().out)
+    for key in ("links_held", "min_margin_m", "min_distance_m", "max_speed_mps", "loss",
+                "latency_ms"):
+        assert key in v
+    assert list(v["links_held"].values()) == [bool(x) for x in result.links_held]
+    assert math.isclose(v["min_margin_m"], result.min_margin_m, abs_tol=1e-9)
+    assert math.isclose(v["min_distance_m"], result.min_distance_m, abs_tol=1e-9)
+    assert math.isclose(v["max_speed_mps"], result.max_speed_mps, abs_tol=1e-9)
+    assert all(x["lost"] == 0 for x in v["loss"].values())
+    assert v["ok"] is bool(np.all(result.links_held))
+    figures = [Path(f) for f in v["figures"]]
+    assert {f.name for f in figures} == {"commands.png", "positions.png", "margins.png",
+                                         "distances.png", "trajectories.png"}
+    for f in figures:
+        assert f.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and f.stat().st_size > 20_000
+
+
+def test_simulation_file_is_indexed_mcap_with_schemas_and_foxglove(
+        paper_sim: tuple[object, Path]) -> None:
+    result, path = paper_sim
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics is not None
+        topics = {c.topic: c for c in summary.channels.values()}
+        names = {summary.schemas[c.schema_id].name for c in summary.channels.values()}
+        assert {"Uwb", "Pose", "VelocityCmd", "AgentStatus", "foxglove.PoseInFrame",
+                "foxglove.SceneUpdate"} <= names
+        steps = len(result.t_s)
+        counts = {summary.channels[c].topic: n
+                  for c, n in summary.statistics.channel_message_counts.items()}
+        for a in ("uav1", "uav2", "uav3", "uav4"):
+            for kind in ("uwb", "pose", "cmd"):
+                assert counts[keys.agent_key("paper", a, kind)] == steps
+        assert "/foxglove/uav1/pose" in topics and "/foxglove/scene" in topics
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        assert meta["fovswarm"]["scenario"] == "paper"
+        assert {"fovswarm", "zenoh", "mcap", "python", "host"} <= set(meta["fovswarm"])
+        (att,) = list(reader.iter_attachments())
+        assert att.name == "scenario.toml" and b"uav4" in att.data
+
+
+def test_replay_reader_matches_mcap_library_order(paper_sim: tuple[object, Path]) -> None:
+    _, path = paper_sim
+    with open(path, "rb") as f:
+        ours_lib = [(c.topic, m.log_time, m.data) for _, c, m in
+                    make_reader(f).iter_messages(log_time_order=True)
+                    if not c.topic.startswith("/")]
+    with open_recording(path) as rec:
+        topics = {cid: ch.topic for cid, ch in rec.channels.items()}
+        ours = [(topics[cid], log, data) for cid, _s, log, _p, data in iter_replay(rec)]
+    assert len(ours) == len(ours_lib)
+    assert [o[1] for o in ours] == [o[1] for o in ours_lib]
+    assert sorted(ours) == sorted(ours_lib)
+
+
+def _write(path: Path, seqs: list[int]) -> None:
+    key = keys.agent_key("s", "a1", "uwb")
+    with open(path, "wb") as f:
+        w = RecordingWriter(f, swarm="s")
+        for i, seq in enumerate(seqs):
+            w.write_sample(key, encode(Uwb(agent="a1", t_ns=T0 + i, seq=seq,
+                                           pos_m=(0.0, 0.0, 0.0), err_m=0.1)), T0 + i)
+        w.write_sample(key, b"not json", T0 + len(seqs))
+        w.write_sample("swarm/s/a1/nonsense", b'{"x": 1}', T0 + len(seqs) + 1)
+        w.finish()
+
+
+def test_invalid_and_unknown_samples_are_kept_on_schemaless_channels(tmp_path: Path) -> None:
+    path = tmp_path / "x.mcap"
+    _write(path, [0, 1, 2])
+    with open_recording(path) as rec:
+        raw = [c for c in rec.channels.values() if c.schema_id == 0]
+        assert {(c.topic, c.message_encoding) for c in raw} == {
+            ("swarm/s/a1/uwb", "application/octet-stream"), ("swarm/s/a1/nonsense", "json")}
+        assert sum(1 for _ in rec.messages()) == 5
+
+
+def test_loss_from_seq_gaps(tmp_path: Path) -> None:
+    from logs.replay import load_recorded_scenario  # noqa: F401 - the report needs a scenario
+
+    path = tmp_path / "gaps.mcap"
+    _write(path, [0, 1, 2, 5, 6, 9])
+    with open_recording(path) as rec:
+        fd = report.load_flight(rec, load_scenario("paper"))
+    v = report.compute_verdict(fd)
+    assert v.loss["swarm/s/a1/uwb"] == {"received": 6, "lost": 4, "duplicates": 0}
+
+
+@pytest.mark.parametrize("damage", ["truncate", "corrupt", "garbage", "empty"])
+def test_damaged_file_gives_a_clear_error(paper_sim: tuple[object, Path], tmp_path: Path,
+                                          damage: str,
+                                          capsys: pytest.CaptureFixture[str]) -> None:
+    _, path = paper_sim
+    data = bytearray(path.read_bytes())
+    bad = tmp_path / f"{damage}.mcap"
+    if damage == "truncate":
+        bad.write_bytes(data[: len(data) // 2])
+    elif damage == "corrupt":
+        mid = len(data) // 3
+        data[mid:mid + 64] = os.urandom(64)
+        bad.write_bytes(data)
+    elif damage == "garbage":
+        bad.write_bytes(b"this is not an mcap file at all")
+    else:
+        bad.write_bytes(b"")
+    rc = report.main([str(bad), "--no-figures"])
+    err = capsys.readouterr().err
+    assert rc == 1
+    assert "Traceback" not in err and str(bad) in err
+    if damage == "truncate":
+        assert "truncated" in err and "swarm log recover" in err
+
+
+def test_recover_of_a_complete_file_keeps_everything(paper_sim: tuple[object, Path],
+                                                     tmp_path: Path) -> None:
+    _, path = paper_sim
+    out = tmp_path / "r.mcap"
+    res = recover(path, out)
+    with open_recording(path) as a, open_recording(out) as b:
+        assert res.complete and res.messages == a.statistics.message_count
+        assert b.statistics.message_count == a.statistics.message_count
+        assert [m[4] for m in a.messages()][:1000] == [m[4] for m in b.messages()][:1000]
+
+
+def test_open_recording_names_a_missing_footer(tmp_path: Path) -> None:
+    path = tmp_path / "cut.mcap"
+    _write(path, [0, 1])
+    path.write_bytes(path.read_bytes()[:-10])
+    with pytest.raises(McapFormatError, match="truncated"):
+        open_recording(path)
