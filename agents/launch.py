@@ -575,7 +575,7 @@ class Launch:
         except LaunchError as err:
             self.failures.append(str(err))
             self.console.print(f"[bold red]swarm up:[/] {err}", highlight=False)
-        held = bool(verdict and verdict.get("links_held") is True)
+        held = _all_held(verdict)
         if self.interrupted.is_set():
             code = 130
         elif self.failures or not held:
@@ -620,7 +620,7 @@ class Launch:
             raise KeyboardInterrupt
 
     def _print_result(self, verdict: dict[str, Any] | None, code: int) -> None:
-        held = verdict.get("links_held") if verdict else None
+        held = _all_held(verdict) if verdict else None
         low = verdict.get("min_margin_m") if verdict else None
         style = "bold green" if held and code == 0 else "bold red"
         word = "links held" if held else ("LINK BROKEN" if verdict else "no verdict")
@@ -634,12 +634,26 @@ class Launch:
             self.console.print(f"report         {self.report_dir}")
         self.console.print(f"process logs   {self.logs_dir}")
         if self.cfg.json:
+            per_edge = verdict.get("links_held") if verdict else None
             out = {"links_held": held, "min_margin_m": low, "exit_code": code,
+                   "links_held_per_edge": per_edge if isinstance(per_edge, dict) else None,
                    "interrupted": self.interrupted.is_set(), "failures": self.failures,
                    "out_dir": str(self.out_dir),
                    "mcap": str(self.mcap_path) if self.cfg.record else None,
                    "verdict": verdict}
             print(json.dumps(out, default=str), file=self.stdout, flush=True)
+
+
+def _all_held(verdict: dict[str, Any] | None) -> bool:
+    """Whether every link held: ``swarm report`` gives ``ok`` and ``links_held`` per edge
+    (edge name -> bool); the launcher's own verdict gives one bool."""
+    if not verdict:
+        return False
+    per_edge = verdict.get("links_held")
+    if isinstance(per_edge, dict):
+        return bool(per_edge) and all(v is True for v in per_edge.values()) and \
+            verdict.get("ok", True) is True
+    return per_edge is True
 
 
 def _ready_word(line: str) -> bool:
