@@ -86,6 +86,7 @@ READY_PREFIX: Final[str] = "ready"
 #: so a flood of garbage on random keys cannot grow the table (or a status message) forever.
 OTHER_KEYS: Final[str] = "(other keys)"
 _MAX_COUNTED_KEYS: Final[int] = 256
+_MAX_KEY_CHARS: Final[int] = 200
 _LOG_INTERVAL_S: Final[float] = 1.0
 _JSON: Final = zenoh.Encoding.APPLICATION_JSON
 
@@ -521,7 +522,7 @@ class Bus:
                 if cls is None:
                     cls = _keys.message_type_for_key(key)
                     if cls is None:
-                        raise MessageError("?", "", f"key {key} carries no messages")
+                        raise _keys.KeyFormatError(f"key {key!r} carries no messages")
                 msg = decode(cls, sample.payload.to_bytes())
             except (MessageError, _keys.KeyFormatError) as err:
                 self._count_invalid(key, err)
@@ -636,6 +637,8 @@ class Bus:
     def _bump(self, table: dict[str, int], key: str) -> tuple[int, bool]:
         """Count one event for ``key``; returns (count, whether to log now)."""
         now = time.monotonic()
+        if len(key) > _MAX_KEY_CHARS:  # keep counts printable and inside AgentStatus limits
+            key = key[: _MAX_KEY_CHARS - 3] + "..."
         with self._lock:
             if key not in table and len(table) >= _MAX_COUNTED_KEYS:
                 key = OTHER_KEYS

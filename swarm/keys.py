@@ -8,6 +8,9 @@
     swarm/<swarm>/<agent>/state     bridge -> all    VehicleState
     swarm/<swarm>/<agent>/status    agent -> all     AgentStatus
     swarm/<swarm>/<agent>/alive     liveliness token of the agent (no payload)
+    swarm/<swarm>/<name>/alive/<role>  liveliness token of another process (bridge,
+                                    recorder, monitor, ...): one chunk below the agents'
+                                    tokens, so ``swarm/<s>/*/alive`` still means agents
     swarm/<swarm>/ctl               ground -> all    Control
 
 One prefix per swarm, so several swarms can share a network. Swarm and agent ids are
@@ -42,10 +45,12 @@ __all__ = [
     "agent_key",
     "alive_glob",
     "alive_key",
+    "all_alive_glob",
     "ctl_key",
     "kind_glob",
     "message_type_for_key",
     "parse_key",
+    "process_alive_key",
     "swarm_glob",
     "validate_id",
 ]
@@ -81,11 +86,16 @@ KeyError_ = KeyFormatError
 
 @dataclass(frozen=True, slots=True)
 class KeyParts:
-    """A parsed key: ``agent`` is None for ``ctl``; ``kind`` is a KINDS key, "alive" or "ctl"."""
+    """A parsed key: ``agent`` is None for ``ctl``; ``kind`` is a KINDS key, "alive" or "ctl".
+
+    ``role`` is set for a process token ``swarm/<s>/<name>/alive/<role>`` (``agent`` is then
+    the process name), None otherwise.
+    """
 
     swarm: str
     agent: str | None
     kind: str
+    role: str | None = None
 
 
 def validate_id(value: object, what: str = "id") -> str:
@@ -126,6 +136,17 @@ def alive_key(swarm: str, agent: str) -> str:
     return f"{PREFIX}/{validate_id(swarm, 'swarm id')}/{validate_id(agent, 'agent id')}/{ALIVE}"
 
 
+def process_alive_key(swarm: str, name: str, role: str) -> str:
+    """``swarm/<swarm>/<name>/alive/<role>``: liveliness token of a non-agent process.
+
+    E.g. ``process_alive_key("paper", "uav1", "bridge")`` for uav1's MAVLink bridge, or
+    ``("paper", "_ground", "recorder")``. Below the agent's own token, so
+    :func:`alive_glob` (agents) does not match it; :func:`all_alive_glob` matches both.
+    """
+    swarm, name = validate_id(swarm, "swarm id"), validate_id(name, "process name")
+    return f"{PREFIX}/{swarm}/{name}/{ALIVE}/{validate_id(role, 'process role')}"
+
+
 def ctl_key(swarm: str) -> str:
     """``swarm/<swarm>/ctl``: ground commands (Control)."""
     return f"{PREFIX}/{validate_id(swarm, 'swarm id')}/{CTL}"
@@ -148,6 +169,11 @@ def alive_glob(swarm: str) -> str:
     return kind_glob(swarm, ALIVE)
 
 
+def all_alive_glob(swarm: str) -> str:
+    """``swarm/<swarm>/*/alive/**``: agents' and other processes' liveliness tokens."""
+    return f"{PREFIX}/{validate_id(swarm, 'swarm id')}/*/{ALIVE}/**"
+
+
 def agent_glob(swarm: str, agent: str) -> str:
     """``swarm/<swarm>/<agent>/*``: every key of one agent."""
     return f"{PREFIX}/{validate_id(swarm, 'swarm id')}/{validate_id(agent, 'agent id')}/*"
@@ -157,6 +183,7 @@ def parse_key(key: str) -> KeyParts:
     """Split a concrete fovswarm key into swarm, agent and kind.
 
     ``swarm/s/a/<kind>`` -> KeyParts(s, a, kind) for kind in KINDS or "alive";
+    ``swarm/s/name/alive/role`` -> KeyParts(s, name, "alive", role);
     ``swarm/s/ctl`` -> KeyParts(s, None, "ctl").
 
     Raises:
@@ -173,6 +200,9 @@ def parse_key(key: str) -> KeyParts:
         if parts[2] != CTL:
             raise KeyFormatError(f"key {key!r}: expected '{PREFIX}/<swarm>/{CTL}'")
         return KeyParts(swarm, None, CTL)
+    if len(parts) == 5 and parts[3] == ALIVE:
+        name = validate_id(parts[2], f"process name in key {key!r}")
+        return KeyParts(swarm, name, ALIVE, validate_id(parts[4], f"process role in key {key!r}"))
     if len(parts) != 4:
         raise KeyFormatError(
             f"key {key!r} has {len(parts)} parts: expected '{PREFIX}/<swarm>/<agent>/<kind>'"

@@ -187,14 +187,18 @@ def test_invalid_counts_bounded_under_random_keys(pair: tuple[Bus, Bus]) -> None
     b.subscribe(keys.kind_glob(SWARM, "pose"), None, callback)
     probe = a.publisher(keys.agent_key(SWARM, "last", "pose"))
     _sync(a, b)
+    long_key = f"swarm/{SWARM}/{'x' * 300}/pose"  # matches the glob, outside the id rule
+    a.put_raw(long_key, encode(_pose()))
     for i in range(300):
         a.put_raw(keys.agent_key(SWARM, f"junk{i}", "pose"), b"x")
     probe.put(_pose(agent="last"))
     assert inbox.get(timeout=WAIT_S)[1] == _pose(agent="last")
     counts = b.invalid_counts()
     assert len(counts) == 257
-    assert counts[OTHER_KEYS] == 300 - 256
-    assert sum(counts.values()) == 300
+    assert counts[long_key[:197] + "..."] == 1  # long keys are shortened, not dropped
+    assert counts[OTHER_KEYS] == 301 - 256
+    assert sum(counts.values()) == 301
+    assert max(len(k) for k in counts) == 200
 
 
 def test_callback_exception_does_not_stop_subscriber(pair: tuple[Bus, Bus]) -> None:

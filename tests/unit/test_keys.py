@@ -41,6 +41,8 @@ def test_layout_matches_design() -> None:
     assert kind_glob("paper", "pose") == "swarm/paper/*/pose"
     assert alive_glob("paper") == "swarm/paper/*/alive"
     assert keys.agent_glob("paper", "uav1") == "swarm/paper/uav1/*"
+    assert keys.process_alive_key("paper", "uav3", "bridge") == "swarm/paper/uav3/alive/bridge"
+    assert keys.all_alive_glob("paper") == "swarm/paper/*/alive/**"
 
 
 def test_kinds_map_to_message_types() -> None:
@@ -66,6 +68,18 @@ def test_agent_key_round_trip(swarm: str, agent: str, kind: str) -> None:
 def test_alive_and_ctl_round_trip(swarm: str, agent: str) -> None:
     assert parse_key(alive_key(swarm, agent)) == KeyParts(swarm, agent, "alive")
     assert parse_key(ctl_key(swarm)) == KeyParts(swarm, None, "ctl")
+    assert parse_key(keys.process_alive_key(swarm, agent, "recorder")) == KeyParts(
+        swarm, agent, "alive", "recorder")
+    assert message_type_for_key(keys.process_alive_key(swarm, agent, "bridge")) is None
+
+
+def test_process_alive_key_refuses_bad_parts() -> None:
+    with pytest.raises(InvalidIdError, match="process role 'a b'"):
+        keys.process_alive_key("paper", "uav1", "a b")
+    with pytest.raises(InvalidIdError, match="process role in key"):
+        parse_key("swarm/paper/uav1/alive/*")
+    with pytest.raises(KeyFormatError, match="has 5 parts"):
+        parse_key("swarm/paper/uav1/pose/bridge")
 
 
 @pytest.mark.parametrize(
