@@ -529,9 +529,7 @@ class Launch:
                 opts = self._launcher_options(listen=(endpoint,), connect=())
             self.bus = busmod.Bus.open(opts)
             self.bus.subscribe_raw(keys.swarm_glob(self.swarm), self._on_sample)
-            alive = keys.alive_glob(self.swarm)
-            self.bus.subscribe_liveliness(alive if alive.endswith("**") else alive + "/**",
-                                          self._on_alive)
+            self.bus.subscribe_liveliness(keys.all_alive_glob(self.swarm), self._on_alive)
             self.ctl = self.bus.publisher(keys.ctl_key(self.swarm), reliable=True)
             self.plan(endpoint)
             self.say(f"starting {len(self.procs)} processes for {n} UAVs "
@@ -666,20 +664,10 @@ def _airborne_text(armed: bool, z: float | None) -> str:
     return f"armed={armed}, height {'-' if z is None else f'{z:.1f} m'}"
 
 
-def _process_key(keys_mod: Any, swarm: str, name: str, role: str) -> str | None:
-    make = getattr(keys_mod, "process_alive_key", None)
-    return make(swarm, name, role) if make is not None else None
-
-
 def _bridge_key(swarm: str, agent: str) -> str:
     from swarm import keys
 
-    key = _process_key(keys, swarm, agent, "bridge")
-    if key is None:  # keys.process_alive_key not there yet: the bridge's own helper
-        from bridges.mavlink import bridge_alive_key
-
-        key = bridge_alive_key(swarm, agent)
-    return key
+    return keys.process_alive_key(swarm, agent, "bridge")
 
 
 # ------------------------------------------------------------------------------ CLI

@@ -681,9 +681,8 @@ class _Feed:
 
 
 def _alive_glob(swarm: str) -> str:
-    glob = keys.alive_glob(swarm)
-    # Match both the agents' "<agent>/alive" and the processes' "<name>/alive/<role>".
-    return glob if glob.endswith("**") else glob + "/**"
+    # Both the agents' "<agent>/alive" and the processes' "<name>/alive/<role>".
+    return keys.all_alive_glob(swarm)
 
 
 @contextlib.contextmanager
@@ -757,8 +756,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _process_alive_key(swarm: str) -> str | None:
-    make = getattr(keys, "process_alive_key", None)
-    return make(swarm, "_ground", "monitor") if make is not None else None
+    return keys.process_alive_key(swarm, "_ground", "monitor")
 
 
 def _run_live(ns: argparse.Namespace, model: MonitorModel, feed: _Feed, ctl: Any,
