@@ -400,6 +400,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--flush-interval", type=float, default=0.5, metavar="S",
                         help="close a chunk at least this often (s; bounds data lost in a crash)")
     parser.add_argument("--no-foxglove", action="store_true", help="do not write derived channels")
+    parser.add_argument("--chunk-size", type=int, default=1 << 20, metavar="BYTES",
+                        help="close a chunk at this uncompressed size (default 1 MiB)")
     _bus.add_bus_arguments(parser)
     args = parser.parse_args(argv)
     try:
@@ -426,7 +428,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     previous: dict[int, Any] = {}
     try:
         writer = RecordingWriter(stream, scenario=scenario, swarm=swarm,
-                                 derive=not args.no_foxglove)
+                                 derive=not args.no_foxglove,
+                                 chunk_size_bytes=max(args.chunk_size, 1024))
         writer.flush()
         with _bus.Bus.open(opts) as bus:
             recorder = Recorder(bus, swarm, writer, flush_interval_s=args.flush_interval)
