@@ -434,6 +434,15 @@ class AgentCore:
         self._last_result = None  # links unknown without own position
         return cmd
 
+    def final(
+        self, mono_ns: int, wall_ns: int, bus_invalid: Mapping[str, int] | None = None
+    ) -> tuple[VelocityCmd, AgentStatus]:
+        """The last zero ``cmd`` (reason ``shutdown``) and ``status`` before the process exits."""
+        cmd = self.zero_cmd(wall_ns, REASON_SHUTDOWN)
+        self._last_mode, self._last_reason = cmd.mode, REASON_SHUTDOWN
+        self._last_result = None
+        return cmd, self.status(mono_ns, wall_ns, bus_invalid)
+
     def status_due(self, mono_ns: int) -> bool:
         return mono_ns >= self._next_status_mono_ns
 
@@ -724,11 +733,9 @@ def run_agent(
                     errors.warning("timer", "timer step failed: %r", exc)
             # Shutdown: a final zero command and a status the ground can see.
             try:
-                pub_cmd.put(core.zero_cmd(time.time_ns(), REASON_SHUTDOWN))
-                core._last_mode = "hold" if core.started else "idle"
-                core._last_reason = REASON_SHUTDOWN
-                core._last_result = None
-                publish_status()
+                cmd, status = core.final(mono(), time.time_ns(), bus.invalid_counts())
+                pub_cmd.put(cmd)
+                pub_status.put(status)
             except Exception as exc:
                 log.error("final command failed: %r", exc)
 

@@ -352,3 +352,18 @@ def test_status_links_and_loop_rate(scenario):
     assert all(m > 0 for m in link.margins_m) and math.isfinite(link.energy)
     assert st.mode == "track" and st.hold_reason == ""
     assert core.status(400 * MS, 0).loop_hz == 0.0
+
+
+def test_final_command_and_status_on_shutdown(scenario):
+    core = make_core(scenario, "uav2")
+    core.boot(0)
+    feed_all_neighbours(core, scenario, 0)
+    core.handle("ctl", CTL, ctl("start"), 0, 0)
+    last = own(core, 0, 10 * MS, 4.5, 1.0).cmd
+    cmd, st = core.final(20 * MS, 99, {"k": 1})
+    assert (cmd.mode, cmd.reason, cmd.vel_mps, cmd.src_t_ns) == ("hold", "shutdown", (0.0,) * 3, 0)
+    assert cmd.seq == last.seq + 1 and cmd.t_ns == 99
+    assert (st.mode, st.hold_reason, st.links, st.invalid) == ("hold", "shutdown", (), {"k": 1})
+    idle = make_core(scenario, "uav1")
+    idle.boot(0)
+    assert idle.final(1, 1)[0].mode == "idle"
