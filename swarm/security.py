@@ -11,8 +11,8 @@ call is :func:`init_keys`) makes, with the ``cryptography`` package:
   ========  ===================================  ==========================================
   agent     a UAV's processes (agent daemon,     ``swarm/<s>/<agent>/**`` only
             MAVLink bridge, UWB bridge)
-  ground    a ground station (monitor,           ``swarm/<s>/ctl`` and ``swarm/<s>/_ground/**``
-            recorder, operator tools)
+  ground    a ground station (monitor,           ``swarm/<s>/ctl`` and ``swarm/<s>/_$*/**``
+            recorder, operator tools)            (the ``_ground``, ``_recorder`` ... slots)
   router    a zenoh router that relays           ``swarm/<s>/**`` (it forwards the others'
             traffic between the others           traffic, after checking it on ingress)
   sim       the simulated vehicles of            ``swarm/<s>/*/uwb`` and
@@ -69,30 +69,43 @@ deny > explicit allow > ``default_permission``. With ``default_permission = "den
 installs both the ingress and the egress interceptor, so we grant, per role, ingress rights
 as in the table above and, to every member, egress of everything under ``swarm/<s>/**``
 (a node may send members what they subscribed to; it sends nothing to a transport whose CN
-is not a member). Transports opened without a certificate match no subject and get the
-default: deny.
+is not a member). A transport whose CN names no role (which mutual TLS already prevents)
+would match no subject and get the default: deny.
 
 The check happens at the *receiver of a transport*, so it protects exactly the nodes that
 run it: an attacker holding uav2's certificate that connects straight to a node has its
 puts on ``swarm/<s>/uav1/**`` dropped by that node before routing. Hence:
 
-- **Peer mesh** (``swarm up`` on one machine, agents as peers): every node carries the same
-  ACL (each role config embeds the whole swarm's ACL), so every receiver checks what each
-  of its direct neighbours sends. zenoh peers in ``peer_to_peer`` routing do not relay
-  between peers, so what a peer receives always comes straight from its author.
-- **Star through a router** (several hosts; peers or clients connect to a ``router`` role
-  node): the router checks the sender on ingress and then forwards. The receivers then see
-  the *router's* CN on that transport, which is why the router kind may put on the whole
-  ``swarm/<s>/**``: trust in a relay is trust in its ingress check.
-- A client attached to an *agent* peer would have its traffic relayed under the agent's
-  CN and rejected by the others when it is not the agent's own keys: attach clients to a
-  router-role node.
+- **Peer mesh** (``swarm up`` on one machine): every process is a peer. Each role config
+  makes its peer listen on an ephemeral loopback TLS port (``tls/127.0.0.1:0``, replaced by
+  ``--listen``), so peers that connect to one common node learn each other's locators by
+  gossip and open direct TLS transports to each other. This matters: zenoh 1.10 peers in
+  ``peer_to_peer`` routing do not relay between peers (measured: a peer that does not
+  listen hears only the node it connected to), so in a mesh what a peer receives comes
+  straight from its author, and every receiver checks the author's CN itself. That is why
+  every role config carries the same, whole-swarm ACL.
+- **Star through a router** (several hosts): the router-role node listens, every other
+  session is a zenoh *client* of it (``--mode client``; peers that do not listen get no
+  routing from a router in zenoh 1.10, measured). The router checks each client on
+  ingress and then forwards; receivers see the *router's* CN on their transport, which is
+  why the router kind may put on the whole ``swarm/<s>/**``: trust in a relay is trust in
+  its ingress check. Peers (listening) attached to a router also work: they mesh directly.
+- A client attached to an *agent* peer would have the others' traffic relayed to it under
+  the agent's CN, and would reject it: attach clients to a router-role node.
+- On several hosts with a mesh, each peer must listen on an address the others can reach
+  and its certificate must name that address (``--san uav1=10.0.0.11``), because
+  ``verify_name_on_connect`` checks the dialled host against the SAN.
+
+Both topologies, every refusal and every grant above are exercised for real (TLS zenoh
+sessions on 127.0.0.1) by ``tests/integration/test_secure_bus.py``. Ed25519 certificates
+(``--key-type ed25519``) are accepted by zenoh 1.10's rustls too (tested); P-256 stays the
+default for the widest support (zenoh-pico with mbedTLS).
 
 Limitations (zenoh 1.10 ACL)
 ----------------------------
 - The ACL binds a key to the transport's CN, not to the payload: a message's ``agent`` /
-  ``issuer`` field is not checked by zenoh. Receivers should compare it with the key
-  (:func:`swarm.keys.parse_key`), which they do anyway.
+  ``issuer`` field is not checked by zenoh. A receiver that cares should compare it with
+  the key's agent (:func:`swarm.keys.parse_key`).
 - It cannot say "only the owner may subscribe to its cmd": every member may read every key
   of the swarm (the brief's "subscribe widely"). Confidentiality is against non-members only
   (TLS, and no egress to non-members).
@@ -151,6 +164,8 @@ KINDS: Final[tuple[str, ...]] = ("agent", "ground", "router", "sim")
 
 #: The agent-id slot used by ground processes' liveliness keys (keys.process_alive_key).
 GROUND_NAME: Final[str] = "_ground"
+#: Key slots starting with this belong to ground processes; role names may not start so.
+GROUND_PREFIX: Final[str] = "_"
 
 MANIFEST: Final[str] = "manifest.json"
 CA_DIR: Final[str] = "ca"
@@ -247,7 +262,10 @@ def _role_put_keys(swarm: str, name: str, kind: str) -> list[str]:
     if kind == "agent":
         return [f"{base}/{name}/**"]
     if kind == "ground":
-        return [ctl_key(swarm), ground_space]
+        # Every "_name" slot: _ground/alive/<role> (keys.process_alive_key) and the
+        # recorder's own _recorder/alive. Role names may not start with "_", so no agent
+        # can own such a slot.
+        return [ctl_key(swarm), f"{base}/{GROUND_PREFIX}$*/**"]
     if kind == "router":
         return [swarm_glob(swarm)]
     if kind == "sim":
@@ -553,9 +571,10 @@ def _parse_roles(
             raise SecurityError(f"{kind} names must be a sequence of ids, got the string {names!r}")
         for name in names:
             validate_id(name, f"{kind} name")
-            if name == GROUND_NAME:
+            if name.startswith(GROUND_PREFIX):
                 raise SecurityError(
-                    f"{kind} name {name!r} is reserved for ground processes' liveliness keys"
+                    f"{kind} name {name!r}: names starting with {GROUND_PREFIX!r} are "
+                    "reserved for ground processes' keys (e.g. _ground/alive/recorder)"
                 )
             if name in roles:
                 raise SecurityError(

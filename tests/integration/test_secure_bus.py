@@ -226,8 +226,18 @@ def test_liveliness_token_on_a_foreign_key_is_dropped(net: Net) -> None:
     own.undeclare()
 
     uav1 = net.sender("uav1")  # positive control: the owner's token is seen
+    forged_ground = uav1.liveliness_token(f"swarm/{SWARM}/_recorder/alive")
     uav1.liveliness_token(f"swarm/{SWARM}/uav1/alive/bridge")
     assert net.alive.wait_for(f"swarm/{SWARM}/uav1/alive/bridge")
+    assert (f"swarm/{SWARM}/_recorder/alive", True) not in net.alive.events
+    forged_ground.undeclare()
+
+    # Ground processes own the "_" slots: the recorder's and the monitor's tokens are seen.
+    recorder = net.sender("ground")
+    recorder.liveliness_token(f"swarm/{SWARM}/_recorder/alive")
+    recorder.liveliness_token(f"swarm/{SWARM}/_ground/alive/monitor")
+    assert net.alive.wait_for(f"swarm/{SWARM}/_recorder/alive")
+    assert net.alive.wait_for(f"swarm/{SWARM}/_ground/alive/monitor")
 
 
 def test_sim_role_may_put_every_uwb_and_nothing_else(keyset: KeySet) -> None:

@@ -160,7 +160,7 @@ def test_acl_grants_per_role() -> None:
                              "sim": "sim"})
     assert _grants(acl, "uav1", "put") == {"swarm/alpha/uav1/**"}
     assert _grants(acl, "uav1", "liveliness_token") == {"swarm/alpha/uav1/**"}
-    assert _grants(acl, "ground", "put") == {"swarm/alpha/ctl", "swarm/alpha/_ground/**"}
+    assert _grants(acl, "ground", "put") == {"swarm/alpha/ctl", "swarm/alpha/_$*/**"}
     assert _grants(acl, "router", "put") == {"swarm/alpha/**"}
     assert _grants(acl, "sim", "put") == {"swarm/alpha/*/uwb", "swarm/alpha/_ground/**"}
     for name in ("uav1", "ground", "router", "sim"):
@@ -212,6 +212,7 @@ def test_cli_writes_refuses_and_names_bad_input(tmp_path: Path,
         ({"agents": []}, SecurityError, "at least one agent"),
         ({"agents": "uav1"}, SecurityError, "sequence"),
         ({"agents": ["_ground"]}, SecurityError, "reserved"),
+        ({"agents": ["uav1"], "grounds": ["_recorder"]}, SecurityError, "reserved"),
         ({"agents": ["a/b"]}, InvalidIdError, "agent name"),
         ({"agents": ["uav1"], "days": 0}, SecurityError, "days"),
         ({"agents": ["uav1"], "hosts": {"uav7": ["x"]}}, SecurityError, "not a role"),
