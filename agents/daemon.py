@@ -816,7 +816,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise ValueError(f"--status-hz must be > 0, got {args.status_hz}")
         opts = busmod.options_from_args(args)
     except (ConfigError, KeyError, ValueError) as exc:
-        print(f"swarm agent: {exc}", file=sys.stderr)
+        text = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
+        print(f"swarm agent: {text}", file=sys.stderr)
         return 2
 
     stop = threading.Event()
@@ -830,16 +831,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     def ready() -> None:
         print(f"ready agent {args.id} swarm {scenario.swarm}", flush=True)
 
-    return run_agent(
-        scenario,
-        args.id,
-        opts,
-        position_source=args.position_source,
-        stale_s=args.stale,
-        status_hz=args.status_hz,
-        stop=stop,
-        ready=ready,
-    )
+    try:
+        return run_agent(
+            scenario,
+            args.id,
+            opts,
+            position_source=args.position_source,
+            stale_s=args.stale,
+            status_hz=args.status_hz,
+            stop=stop,
+            ready=ready,
+        )
+    except busmod.BusError as exc:
+        print(f"swarm agent: {exc}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":
