@@ -228,8 +228,9 @@ class AgentCore:
         self._hold_period_ns = round(1e9 / self.config.hold_rate_hz)
         self._status_period_ns = round(1e9 / self.config.status_hz)
         self._subscribed = frozenset(self.config.subscribed_ids)
-        self._own_uwb_key = keys.agent_key(self.config.swarm, self.config.agent_id, "uwb")
-        self._own_state_key = keys.agent_key(self.config.swarm, self.config.agent_id, "state")
+        self._pose_keys = {
+            keys.agent_key(self.config.swarm, j, "pose"): j for j in self.config.subscribed_ids
+        }
 
     # ----------------------------------------------------------------- bookkeeping
 
@@ -272,8 +273,8 @@ class AgentCore:
 
     def on_pose(self, key: str, msg: Pose, mono_ns: int) -> None:
         """A neighbour's ``Pose`` arrived: remember it with its arrival time."""
-        sender = keys.parse_key(key).agent
-        if sender != msg.agent or sender not in self._subscribed:
+        sender = self._pose_keys.get(key)
+        if sender != msg.agent:
             self.count_invalid(key)
             return
         x, y = float(msg.pos_m[0]), float(msg.pos_m[1])
