@@ -117,6 +117,22 @@ def _publish_round(pubs: dict[tuple[str, str], object], k: int) -> None:
                 loop_hz=50.0, invalid={}, yaw_rad=0.0, yaw_mismatch=False))
 
 
+def _wait_recorded(path: Path, n: int, timeout_s: float = 20.0) -> None:
+    """Poll the growing file until it holds n raw-channel messages (bounded)."""
+    from logs._mcapio import scan
+
+    deadline = time.monotonic() + timeout_s
+    got = 0
+    while time.monotonic() < deadline:
+        res = scan(path)
+        topics = {cid: c.topic for cid, c in res.channels.items()}
+        got = sum(1 for m in res.messages if topics[m[0]].startswith("swarm/"))
+        if got >= n:
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"{path}: {got} of {n} messages recorded within {timeout_s} s")
+
+
 def _publishers(bus: Bus, *, kinds: tuple[str, ...] = ("uwb", "pose", "cmd", "status")
                 ) -> dict[tuple[str, str], object]:
     # status is latest-wins (DROP) on the bus; here every sample must be counted, so reliable
@@ -139,17 +155,14 @@ def test_live_recording_reads_back_indexed_with_schemas_and_exact_counts(
             _publish_round(pubs, k)
         bus.put_raw(keys.agent_key(SWARM, "uav1", "pose"), b'{"agent": "uav1"}')  # invalid
         bus.put_raw(f"swarm/{SWARM}/uav1/bogus", b"\x00\x01binary")  # unknown key
-        # the recorder counts what it has seen in its summary; wait for it via the file:
-        # the last message is in once a flush (<= 0.5 s) has written its chunk
-        deadline = time.monotonic() + 10
-        while time.monotonic() < deadline and out.stat().st_size < 20_000:
-            time.sleep(0.05)
-        time.sleep(0.8)  # two flush intervals so the last chunk is written before SIGINT
+        # wait until everything sent is on disk (chunks close every 0.5 s): then SIGINT
+        _wait_recorded(out, rounds * 3 * len(AGENTS) + rounds // 10 * len(AGENTS) + 2)
     rec.signal(signal.SIGINT)
     rc, err = rec.finish()
     assert rc == 0, err
     summary_line = [ln for ln in list(rec.lines.queue) if ln.startswith("swarm record:")]
-    assert summary_line and "1 invalid" in summary_line[0] and "1 on unknown keys" in summary_line[0]
+    assert summary_line and "1 invalid" in summary_line[0]
+    assert "1 on unknown keys" in summary_line[0]
 
     with open(out, "rb") as f:
         reader = make_reader(f)
