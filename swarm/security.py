@@ -3,7 +3,8 @@
 ``swarm keys init --swarm NAME --agents uav1,uav2,...`` (:func:`keys_init_main`, the library
 call is :func:`init_keys`) makes, with the ``cryptography`` package:
 
-- a certificate authority for the swarm (ECDSA P-256, self-signed, ``pathlen:0``);
+- a certificate authority for the swarm (ECDSA P-256 by default, Ed25519 with
+  ``--key-type ed25519``; self-signed, ``pathlen:0``, valid ``--days``, default 365);
 - a certificate and private key per *role*, signed by that CA. Roles are of four kinds:
 
   ========  ===================================  ==========================================
@@ -129,7 +130,7 @@ import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Final, Literal
+from typing import TYPE_CHECKING, Any, Final
 
 from cryptography import x509
 from cryptography.hazmat.primitives import hashes, serialization
@@ -159,7 +160,6 @@ __all__ = [
 
 _log = logging.getLogger(__name__)
 
-RoleKind = Literal["agent", "ground", "router", "sim"]
 KINDS: Final[tuple[str, ...]] = ("agent", "ground", "router", "sim")
 
 #: The agent-id slot used by ground processes' liveliness keys (keys.process_alive_key).
