@@ -112,17 +112,20 @@ class WindParams:
     mean_mps: tuple[float, float] = (0.0, 0.0)
     rejection: float = 0.11
     correlation_s: float = 3.0
+    shared_fraction: float = 0.5
 
 
 class WindModel:
     """Gusty wind as the velocity disturbance the vehicles' loops leave, (n, 2) m/s ENU.
 
-    w_i(t) = mean + g_i(t), g_i = √½ (shared OU) + √½ (own OU), each a 2-D
+    w_i(t) = mean + g_i(t), g_i = √f (shared OU) + √(1−f) (own OU), each a 2-D
     Ornstein–Uhlenbeck process with correlation time T and stationary σ = peak/3 per
     axis; ‖w_i‖ is clipped at ``gust_max_mps`` (the peak, mean included); the result is
     multiplied by ``rejection``. With gust_max 4.5 m/s and rejection 0.11 the vehicle
     sees at most ≈0.5 m/s. ``disturbance_mps`` must be called with non-decreasing t_s
-    and a fixed n (the OU state advances by the exact discretisation).
+    and a fixed n (the OU state advances by the exact discretisation). f =
+    ``shared_fraction`` (default ½ when the config has no such field) is the part of the
+    gust variance common to the whole swarm (1: one air mass, no relative disturbance).
     """
 
     def __init__(self, cfg: Any, rng: np.random.Generator) -> None:
@@ -130,6 +133,9 @@ class WindModel:
         self.mean_mps = np.array([float(cfg.mean_mps[0]), float(cfg.mean_mps[1])])
         self.rejection = float(cfg.rejection)
         self.correlation_s = float(cfg.correlation_s)
+        self.shared_fraction = float(getattr(cfg, "shared_fraction", 0.5))
+        if not (0.0 <= self.shared_fraction <= 1.0):
+            raise SimError(f"wind: shared_fraction must be in [0, 1], got {self.shared_fraction}")
         if not (self.gust_max_mps >= 0 and 0 <= self.rejection <= 1 and self.correlation_s > 0):
             raise SimError(
                 "wind: need gust_max_mps >= 0, 0 <= rejection <= 1, correlation_s > 0, got "
@@ -169,7 +175,8 @@ class WindModel:
                 self._own = a * self._own + b * self._rng.normal(size=(n, 2))
                 self._t_s = float(t_s)
         assert self._shared is not None
-        w = self.mean_mps + math.sqrt(0.5) * (self._shared + self._own)
+        f = self.shared_fraction
+        w = self.mean_mps + math.sqrt(f) * self._shared + math.sqrt(1.0 - f) * self._own
         mag = np.sqrt(np.einsum("ij,ij->i", w, w))
         over = mag > self.gust_max_mps
         if np.any(over):
