@@ -70,6 +70,16 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds used so far by ``pid`` (NaN if unreadable)."""
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return math.nan
+
+
 def _rss_mb(pid: int) -> tuple[float, float]:
     """(VmRSS, VmHWM) of ``pid`` in MB (1e6 bytes), NaN if unreadable."""
     rss = hwm = math.nan
@@ -247,10 +257,10 @@ def _pipeline(bus: Any, endpoint: str, scenario: Any, *, scenario_arg: str, n_ag
 
     def on_cmd(_key: str, cmd: VelocityCmd) -> None:
         now = time.monotonic_ns()
-        modes[cmd.mode] = modes.get(cmd.mode, 0) + 1
-        if cmd.src_t_ns == 0:
+        if cmd.src_t_ns == 0:  # a timer hold or the final shutdown command: not a step
             timer_cmds[0] += 1
             return
+        modes[cmd.mode] = modes.get(cmd.mode, 0) + 1
         with lock:
             sent = published.pop((cmd.agent, cmd.src_t_ns), None)
         if sent is not None:
@@ -301,13 +311,16 @@ def _pipeline(bus: Any, endpoint: str, scenario: Any, *, scenario_arg: str, n_ag
         n_pub[0] = 0
         timer_before = timer_cmds[0]
         modes.clear()
+        cpu0 = [_cpu_s(p.p.pid) for p in agents]
         _paced(len(ids), rate_hz, duration_s, sync, send)
+        cpu1 = [_cpu_s(p.p.pid) for p in agents]
         deadline = time.monotonic() + 1.0
         while published and time.monotonic() < deadline:
             time.sleep(0.01)
         for a, p in zip(ids, agents, strict=True):
             cur, peak = _rss_mb(p.p.pid)
             rss[a] = {"rss_mb": cur, "hwm_mb": peak}
+        cpu_pct = [100.0 * (b - a) / duration_s for a, b in zip(cpu0, cpu1, strict=True)]
         lost = len(published)
         timer_during = timer_cmds[0] - timer_before
     finally:
@@ -320,6 +333,7 @@ def _pipeline(bus: Any, endpoint: str, scenario: Any, *, scenario_arg: str, n_ag
         received=len(lat_ms),
         lost=lost,
         timer_holds=timer_during,
+        agent_cpu_pct=sum(cpu_pct) / len(cpu_pct),
         modes=modes,
         exit_codes=codes,
     )
@@ -396,7 +410,7 @@ def main(argv: Sequence[str] | None = None) -> int:
           f"  max {r['max_ms']:.3f} ms   (rtt p50 {r['rtt_p50_ms']:.3f}, lost {r['lost']})")
     print(f"pipeline uwb->cmd ({pp['agents']} agents x {pp['rate_hz']:g} Hz, {pp['samples']} "
           f"samples): p50 {pp['p50_ms']:.3f}  p99 {pp['p99_ms']:.3f}  max {pp['max_ms']:.3f} ms"
-          f"   lost {pp['lost']}   modes {pp['modes']}")
+          f"   lost {pp['lost']}   modes {pp['modes']}   agent CPU {pp['agent_cpu_pct']:.1f} %")
     print(f"p99 ratio pipeline/raw: {result['ratio_p99']:.2f}   agent RSS {current:.1f} MB "
           f"(peak {peak:.1f} MB)")
     for name, ok in result["targets"].items():

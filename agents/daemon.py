@@ -19,8 +19,9 @@ Data flow (keys from :mod:`swarm.keys`; ``<me>`` is ``--id``)::
 Structure: :class:`AgentCore` is the whole state machine and is pure (no zenoh, no clocks,
 no threads): every event carries the receiver's monotonic arrival time ``mono_ns`` and
 the wall-clock time ``wall_ns`` to stamp outgoing messages with. :func:`run_agent` is the
-thin zenoh shell: bus callbacks only timestamp and enqueue (``queue.SimpleQueue``) and one
-named worker thread owns the core, so there are no locks.
+thin zenoh shell: bus callbacks only timestamp and enqueue (``queue.SimpleQueue``; poses
+in a second queue that does not wake the worker) and one named worker thread owns the
+core, so there are no locks.
 
 Rules the core implements (documented here once; tests in tests/unit/test_daemon_logic.py):
 
@@ -77,6 +78,7 @@ Rules the core implements (documented here once; tests in tests/unit/test_daemon
 from __future__ import annotations
 
 import argparse
+import collections
 import logging
 import math
 import queue
@@ -666,8 +668,18 @@ def run_agent(
         scenario, agent_id, position_source=position_source, stale_s=stale_s, status_hz=status_hz
     )
     core = AgentCore(config=cfg, controller=build_controller(scenario, agent_id))
+    errors = _RateLimitedLog()
     stop = stop or threading.Event()
+    # Two hand-over queues, both drained by the one worker thread. Events that need a
+    # reaction (own samples, state, controls) go to ``q``, whose get() wakes the worker.
+    # Neighbour poses only matter at the next own sample, so they go to ``poses``, which
+    # nobody waits on: a pose costs no thread wake-up here (3 of 4 wake-ups per swarm
+    # period with four agents, right when the CPU is busiest after a step). Before each
+    # event and timer the worker applies the poses that arrived no later than it, so the
+    # order of arrival is kept.
     q: queue.SimpleQueue[Any] = queue.SimpleQueue()
+    poses: queue.SimpleQueue[Any] = queue.SimpleQueue()
+    pending: collections.deque[Any] = collections.deque()
     sw = cfg.swarm
     mono = time.monotonic_ns
 
@@ -678,6 +690,23 @@ def run_agent(
             put((kind, key, msg, mono()))  # only timestamp and hand over: the worker owns state
 
         return cb
+
+    def enqueue_pose(key: str, msg: Any) -> None:
+        poses.put((key, msg, mono()))
+
+    def apply_poses(upto_ns: int) -> None:
+        while True:
+            try:
+                pending.append(poses.get_nowait())
+            except queue.Empty:
+                break
+        while pending and pending[0][2] <= upto_ns:
+            key, msg, arrival_ns = pending.popleft()
+            try:
+                core.on_pose(key, msg, arrival_ns)
+            except Exception as exc:
+                core.count_invalid(key)
+                errors.warning(key, "%s: dropped a pose that failed: %r", key, exc)
 
     with busmod.Bus.open(bus_options) as bus:
         # cmd and pose are reliable (the bridge and replay must get every one) and express
@@ -695,9 +724,8 @@ def run_agent(
         if position_source == "uwb":
             subs.append(bus.subscribe(keys.agent_key(sw, agent_id, "uwb"), Uwb, enqueue("uwb")))
         for j in cfg.subscribed_ids:
-            subs.append(bus.subscribe(keys.agent_key(sw, j, "pose"), Pose, enqueue("pose")))
+            subs.append(bus.subscribe(keys.agent_key(sw, j, "pose"), Pose, enqueue_pose))
         token = bus.liveliness_token(keys.alive_key(sw, agent_id))
-        errors = _RateLimitedLog()
 
         def publish_status() -> None:
             pub_status.put(core.status(mono(), time.time_ns(), bus.invalid_counts()))
@@ -715,6 +743,7 @@ def run_agent(
                     break
                 if item is not None:
                     kind, key, msg, arrival_ns = item
+                    apply_poses(arrival_ns)
                     try:
                         out = core.handle(kind, key, msg, arrival_ns, time.time_ns())
                         if out is not None:
@@ -724,6 +753,7 @@ def run_agent(
                         core.count_invalid(key)
                         errors.warning(key, "%s: dropped an event that failed: %r", key, exc)
                 now = mono()
+                apply_poses(now)
                 try:
                     cmd = core.tick(now, time.time_ns())
                     if cmd is not None:
