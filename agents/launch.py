@@ -632,9 +632,9 @@ class Launch:
             self.console.print(f"report         {self.report_dir}")
         self.console.print(f"process logs   {self.logs_dir}")
         if self.cfg.json:
-            per_edge = verdict.get("links_held") if verdict else None
+            per_edge = verdict.get("links") if verdict else None
             out = {"links_held": held, "min_margin_m": low, "exit_code": code,
-                   "links_held_per_edge": per_edge if isinstance(per_edge, dict) else None,
+                   "links": per_edge if isinstance(per_edge, dict) else None,
                    "interrupted": self.interrupted.is_set(), "failures": self.failures,
                    "out_dir": str(self.out_dir),
                    "mcap": str(self.mcap_path) if self.cfg.record else None,
@@ -643,15 +643,10 @@ class Launch:
 
 
 def _all_held(verdict: dict[str, Any] | None) -> bool:
-    """Whether every link held: ``swarm report`` gives ``ok`` and ``links_held`` per edge
-    (edge name -> bool); the launcher's own verdict gives one bool."""
+    """Whether every link held, from a ``swarm report`` verdict or the launcher's own."""
     if not verdict:
         return False
-    per_edge = verdict.get("links_held")
-    if isinstance(per_edge, dict):
-        return bool(per_edge) and all(v is True for v in per_edge.values()) and \
-            verdict.get("ok", True) is True
-    return per_edge is True
+    return verdict.get("links_held") is True
 
 
 def _ready_word(line: str) -> bool:

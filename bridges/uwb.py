@@ -229,7 +229,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"swarm bridge uwb: {err}", file=sys.stderr)
         return 1
     with bus:
-        pub = bus.publisher(agent_key(scenario.swarm, args.id, "uwb"), reliable=False)
+        pub = bus.publisher(agent_key(scenario.swarm, args.id, "uwb"))
         counts = serve(args.pozyx, transform, args.rate, pub.put, stop, agent=args.id)
     log.info("%s: %s", args.id, counts)
     return 0

@@ -593,7 +593,12 @@ class Fleet:
     ``run(stop)`` serves until ``stop`` is set: it waits on the sockets until the next
     physics tick (a deadline, so the tick rate does not drift), hands each datagram to its
     vehicle, integrates the motion of all vehicles with :func:`swarm.sim.vehicle_step`
-    and sends the due telemetry. ``uwb_sink(i, pos_m)`` receives each UWB sample.
+    and sends the due telemetry. ``uwb_sink(t_ns, pos_m, valid)`` receives each round of
+    UWB samples, stamped on the simulation's clock: ``t_ns`` is the epoch time at which
+    the simulation started plus the simulated time elapsed. At ``--speed 1`` that is the
+    wall clock; at other speeds it is the clock the vehicles live on, so that agents, which
+    take every duration from their samples' stamps (filter, acceleration limit, leader
+    reference), run the same control law as in real time.
     """
 
     def __init__(
@@ -607,7 +612,7 @@ class Fleet:
         tick_hz: float = 100.0,
         signing_key: bytes | None = None,
         trace: IO[str] | None = None,
-        uwb_sink: Callable[[np.ndarray, np.ndarray], None] | None = None,
+        uwb_sink: Callable[[int, np.ndarray, np.ndarray], None] | None = None,
         seed: int | None = None,
     ) -> None:
         from swarm.sim import UwbNoise, WindModel
@@ -652,6 +657,7 @@ class Fleet:
         self._t0_mono = time.monotonic()
         self.t_sim_s = 0.0
         self._uwb_next_s = 0.0
+        self._t0_epoch_ns = time.time_ns()
 
     def _trace(self, rec: dict[str, Any]) -> None:
         if self.trace is not None:
@@ -715,11 +721,13 @@ class Fleet:
         self._uwb_next_s = max(self._uwb_next_s + 1.0 / rate, t_s)
         true_pos = np.array([v.pos_m for v in self.vehicles])
         pos, valid = self.noise.sample(true_pos)
-        self.uwb_sink(np.asarray(pos), np.asarray(valid, dtype=bool))
+        t_ns = self._t0_epoch_ns + round(t_s * 1e9)
+        self.uwb_sink(t_ns, np.asarray(pos), np.asarray(valid, dtype=bool))
 
     def run(self, stop: threading.Event, *, ready: Callable[[], None] | None = None) -> None:
         """Serve until ``stop`` is set (see the class docstring)."""
         self._t0_mono = time.monotonic()
+        self._t0_epoch_ns = time.time_ns()
         next_tick = self._t0_mono
         next_state = next_stats = self._t0_mono
         if ready is not None:
@@ -828,14 +836,13 @@ def main(argv: Sequence[str] | None = None) -> int:
 
             bus = Bus.open(options_from_args(args))
             ids = scenario.ids
-            # latest-wins samples: a dropped one is replaced 1/rate later
-            pubs = [bus.publisher(agent_key(scenario.swarm, a, "uwb"), reliable=False)
-                    for a in ids]
+            # the bus's policy for uwb (reliable, blocking): the recording must hold every
+            # sample the agents stepped on, for `swarm replay --verify`
+            pubs = [bus.publisher(agent_key(scenario.swarm, a, "uwb")) for a in ids]
             seqs = [0] * len(ids)
             err_m = float(scenario.noise.sigma_m)
 
-            def uwb_sink(pos_m: np.ndarray, valid: np.ndarray) -> None:
-                t_ns = time.time_ns()
+            def uwb_sink(t_ns: int, pos_m: np.ndarray, valid: np.ndarray) -> None:
                 for i, pub in enumerate(pubs):
                     if not valid[i]:
                         continue

@@ -75,6 +75,8 @@ class FlightData:
     status_modes: dict[str, list[tuple[int, str, str]]]
     foxglove_logs: list[tuple[int, int, str]] = field(default_factory=list)
     invalid_samples: int = 0
+    #: agent -> {uwb sample t_ns: recorder receive time}, to time the pipeline on one clock
+    uwb_log: dict[str, dict[int, int]] = field(default_factory=dict)
 
 
 def load_flight(rec: Recording, scenario: Any | None = None) -> FlightData:
@@ -113,6 +115,7 @@ def load_flight(rec: Recording, scenario: Any | None = None) -> FlightData:
     seqs: dict[str, list[int]] = {}
     modes: dict[str, list[tuple[int, str, str]]] = {}
     fox: list[tuple[int, int, str]] = []
+    uwb_log: dict[str, dict[int, int]] = {}
     want = set(chans) | ({log_chan} if log_chan is not None else set())
     types = _keys.KINDS
     for cid, _seq, log_ns, _pub, data in rec.messages(channel_ids=want):
@@ -126,7 +129,9 @@ def load_flight(rec: Recording, scenario: Any | None = None) -> FlightData:
         key, agent, kind = chans[cid]
         msg = _msgs.decode(types[kind], data)
         seqs.setdefault(key, []).append(msg.seq)
-        if kind == "pose":
+        if kind == "uwb":
+            uwb_log.setdefault(agent, {})[msg.t_ns] = log_ns
+        elif kind == "pose":
             pose_t.setdefault(agent, []).append(log_ns)
             pose_p.setdefault(agent, []).append((msg.pos_m[0], msg.pos_m[1]))
         elif kind == "cmd":
@@ -153,6 +158,7 @@ def load_flight(rec: Recording, scenario: Any | None = None) -> FlightData:
         yaw={a: (np.asarray(yaw_t.get(a, []), dtype=np.int64),
                  np.asarray(yaw_v.get(a, []), dtype=np.float64)) for a in ids},
         seqs={k: np.asarray(v, dtype=np.int64) for k, v in seqs.items()},
+        uwb_log=uwb_log,
         status_modes=modes, foxglove_logs=fox, invalid_samples=invalid,
     )
 
@@ -240,7 +246,7 @@ def _stats_ms(values_ns: Sequence[int]) -> dict[str, float] | None:
         return None
     arr = np.asarray(values_ns, dtype=np.float64) / 1e6
     return {"p50": float(np.percentile(arr, 50)), "p95": float(np.percentile(arr, 95)),
-            "max": float(arr.max()), "n": len(arr)}
+            "p99": float(np.percentile(arr, 99)), "max": float(arr.max()), "n": len(arr)}
 
 
 @dataclass
@@ -269,7 +275,12 @@ class Verdict:
 
         return {
             "ok": self.ok,
-            "links_held": self.links_held,
+            # one bool, as `swarm simulate` gives it; per edge under "links"
+            "links_held": self.ok,
+            "links": {
+                name: {"held": held, "min_margin_m": fin(self.min_margin_per_edge_m[name])}
+                for name, held in self.links_held.items()
+            },
             "min_margin_per_edge_m": {k: fin(v) for k, v in self.min_margin_per_edge_m.items()},
             "min_margin_m": fin(self.min_margin_m),
             "min_distance_m": fin(self.min_distance_m),
@@ -359,13 +370,20 @@ def compute_verdict(fd: FlightData, margins: list[EdgeMargins] | None = None,
         expected = int(uniq[-1] - uniq[0] + 1)
         loss[key] = {"received": len(seq), "lost": expected - len(uniq),
                      "duplicates": len(seq) - len(uniq)}
-    step, e2e = [], []
-    for meta in fd.cmd_meta.values():
+    step, e2e, pipeline = [], [], []
+    for agent, meta in fd.cmd_meta.items():
+        uwb_seen = fd.uwb_log.get(agent, {})
         for log_ns, _mode, _reason, t_ns, src in meta:
             if src:
                 step.append(t_ns - src)
                 e2e.append(log_ns - src)
-    latency = {"step": _stats_ms(step), "uwb_to_recorder": _stats_ms(e2e)}
+                if src in uwb_seen:
+                    pipeline.append(log_ns - uwb_seen[src])
+    # "pipeline": uwb sample seen by the recorder -> its cmd seen by the recorder, both on
+    # the recorder's clock, so it is right whatever the senders' clocks (or --speed) are.
+    # "step" and "uwb_to_recorder" compare sender stamps and hold only for one clock.
+    latency = {"pipeline": _stats_ms(pipeline), "step": _stats_ms(step),
+               "uwb_to_recorder": _stats_ms(e2e)}
     samples = sum(len(p.t_ns) for p in fd.poses.values())
     return Verdict(held, per_edge, min_margin, min_dist, max_speed, events, log, loss, latency,
                    samples, fd.invalid_samples)

@@ -42,7 +42,8 @@ def test_report_verdict_agrees_with_simulate_paper(paper_sim: tuple[object, Path
     for key in ("links_held", "min_margin_m", "min_distance_m", "max_speed_mps", "loss",
                 "latency_ms"):
         assert key in v
-    assert list(v["links_held"].values()) == [bool(x) for x in result.links_held]
+    assert [x["held"] for x in v["links"].values()] == [bool(x) for x in result.links_held]
+    assert v["links_held"] is bool(np.all(result.links_held))
     assert math.isclose(v["min_margin_m"], result.min_margin_m, abs_tol=1e-9)
     assert math.isclose(v["min_distance_m"], result.min_distance_m, abs_tol=1e-9)
     assert math.isclose(v["max_speed_mps"], result.max_speed_mps, abs_tol=1e-9)
