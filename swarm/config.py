@@ -110,6 +110,9 @@ class LimitsConfig:
 
     v_max_mps: float = 3.0
     a_max_mps2: float = 3.0
+    #: the leader's own speed cap (None: v_max_mps). A leader faster than the followers'
+    #: v_max breaks links: the scenario can say so, and the verdict reports it.
+    leader_v_max_mps: float | None = None
 
 
 @dataclass(frozen=True)
@@ -153,13 +156,17 @@ class WindConfig:
     """Gusty wind as a velocity disturbance, scaled by what the velocity loop leaves.
 
     The vehicle sees ``rejection × wind``: with gusts up to 4.5 m/s and rejection 0.11
-    about 0.5 m/s peak remains.
+    about 0.5 m/s peak remains. ``shared_fraction`` of the gust is common to the whole
+    formation: gusts are coherent over tens to hundreds of metres, far more than the
+    paper's 14 m formation, so most of a gust hits every UAV alike; the rest is local
+    turbulence, independent per vehicle.
     """
 
     gust_max_mps: float = 0.0
     mean_mps: tuple[float, float] = (0.0, 0.0)
     rejection: float = 0.11
     correlation_s: float = 3.0
+    shared_fraction: float = 0.9
 
 
 @dataclass(frozen=True)
@@ -371,6 +378,13 @@ class _Table:
             raise self.err(name, f"{why}, got {v:g}")
         return v
 
+    def optional_number(self, name: str, check: _Check | None = None) -> float | None:
+        """A number if the key is given, else None (TOML has no null)."""
+        if name not in self.data:
+            self.used.add(name)
+            return None
+        return self.number(name, _REQUIRED, check)
+
     def integer(self, name: str, default: Any = None) -> int:
         v = self._get(name, default)
         if isinstance(v, bool) or not isinstance(v, int):
@@ -491,6 +505,7 @@ def parse_scenario(text: str, *, source: str = "<string>", force: bool = False) 
     limits = LimitsConfig(
         v_max_mps=lt.number("v_max_mps", 3.0, _positive),
         a_max_mps2=lt.number("a_max_mps2", 3.0, _positive),
+        leader_v_max_mps=lt.optional_number("leader_v_max_mps", _positive),
     )
     lt.finish()
 
@@ -548,6 +563,7 @@ def parse_scenario(text: str, *, source: str = "<string>", force: bool = False) 
         mean_mps=(mean[0], mean[1]),
         rejection=wt.number("rejection", 0.11, _within(0, 1)),
         correlation_s=wt.number("correlation_s", 3.0, _positive),
+        shared_fraction=wt.number("shared_fraction", 0.9, _within(0, 1)),
     )
     wt.finish()
 
@@ -796,6 +812,8 @@ def dump_scenario(
         "[wind]",
         f"gust_max_mps = {_fmt(base.wind.gust_max_mps)}",
         f"rejection = {_fmt(base.wind.rejection)}",
+        f"correlation_s = {_fmt(base.wind.correlation_s)}",
+        f"shared_fraction = {_fmt(base.wind.shared_fraction)}",
         "",
         "[filter]",
         f"tau_s = {_fmt(base.filter_tau_s)}",

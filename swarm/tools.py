@@ -172,8 +172,13 @@ def simulate_main(argv: Sequence[str] | None = None) -> int:
     if a.v_leader is not None:
         import dataclasses
 
+        # the leader may fly faster than the followers can: that is the point of the test
         scenario = scenario.with_changes(
-            reference=dataclasses.replace(scenario.reference, amplitude_mps=a.v_leader)
+            reference=dataclasses.replace(scenario.reference, amplitude_mps=a.v_leader),
+            limits=dataclasses.replace(
+                scenario.limits,
+                leader_v_max_mps=max(scenario.limits.v_max_mps, a.v_leader),
+            ),
         )
     result = sim.simulate(scenario, duration_s=a.duration, seed=a.seed)
     verdict = _sim_verdict(result, scenario)
