@@ -15,7 +15,12 @@
     samples of a period at once instead (worst case for the 2-core CPU budget).
 All publishers here use zenoh's express mode, as the agent does for cmd and pose (samples
 sent at once, not batched), so the floor and the pipeline see the same transport.
-Also: each agent's resident set (VmRSS at the end, VmHWM peak), in MB.
+The two are measured in alternating blocks (``--block``, 0.4 s: shorter than the agents'
+stale age, so they keep tracking across the gaps) with the echo peer and the agents
+running throughout: on a shared machine both then see the same background load, which
+matters more for a p99 ratio than any code path. ``--block 0`` runs them one after the
+other. Also: each agent's resident set (VmRSS at the end, VmHWM peak), in MB, and its CPU
+use during the pipeline blocks.
 
 Targets (issue 3): pipeline p99 <= 1.5 ms and <= 3x the raw one-hop p99, nothing lost,
 agent RSS <= 80 MB. The figures are printed, not asserted.
@@ -159,13 +164,14 @@ def _echo_main(endpoint: str) -> int:
     return 0
 
 
-def _paced(n_streams: int, rate_hz: float, duration_s: float, sync: bool,
-           send: Any) -> None:
-    """Call ``send(k, i)`` for stream k, sample i on an absolute schedule (no drift)."""
+def _paced(n_streams: int, rate_hz: float, duration_s: float, sync: bool, send: Any, *,
+           first: int = 0) -> int:
+    """Call ``send(k, i)`` for stream k, sample i = first, first+1, ... on an absolute
+    schedule (no drift); returns the next sample index."""
     period_ns = round(1e9 / rate_hz)
     phase_ns = 0 if sync else period_ns // n_streams
     n_samples = max(1, round(duration_s * rate_hz))
-    t0 = time.monotonic_ns() + 50_000_000
+    t0 = time.monotonic_ns() + 2_000_000
     events = sorted(
         (t0 + i * period_ns + k * phase_ns, i, k)
         for i in range(n_samples)
@@ -175,62 +181,68 @@ def _paced(n_streams: int, rate_hz: float, duration_s: float, sync: bool,
         delay = (due - time.monotonic_ns()) / 1e9
         if delay > 0:
             time.sleep(delay)
-        send(k, i)
+        send(k, first + i)
+    return first + n_samples
 
 
-def _raw(bus: Any, endpoint: str, *, n_streams: int, rate_hz: float, duration_s: float,
-         sync: bool) -> dict[str, Any]:
-    echo = _Proc([sys.executable, "-m", "agents.bench", "--_echo", endpoint])
-    legs: list[float] = []
-    rtts: list[float] = []
-    got = threading.Event()
-    count = [0]
-    expected = max(1, round(duration_s * rate_hz)) * n_streams
+class _RawFloor:
+    """Ping-pong with a bare zenoh echo peer; both legs timed one-way (shared monotonic)."""
 
-    def on_pong(_key: str, payload: bytes) -> None:
+    _PAD = b"x" * 100  # about the size of an encoded Uwb
+
+    def __init__(self, bus: Any, endpoint: str, *, n_streams: int, rate_hz: float,
+                 sync: bool) -> None:
+        self.n_streams, self.rate_hz, self.sync = n_streams, rate_hz, sync
+        self.legs: list[float] = []
+        self.rtts: list[float] = []
+        self.sent = 0
+        self.received = 0
+        self.echo = _Proc([sys.executable, "-m", "agents.bench", "--_echo", endpoint])
+        bus.subscribe_raw(_PONG, self._on_pong)
+        self.pub = bus.publisher(_PING, reliable=True, express=True)
+
+    def _on_pong(self, _key: str, payload: bytes) -> None:
         now = time.monotonic_ns()
         arrival_s, sent_s, _pad = payload.split(b" ", 2)
         arrival, sent = int(arrival_s), int(sent_s)
-        legs.append((arrival - sent) / 1e6)
-        legs.append((now - arrival) / 1e6)
-        rtts.append((now - sent) / 1e6)
-        count[0] += 1
-        if count[0] >= expected:
-            got.set()
+        self.legs.append((arrival - sent) / 1e6)
+        self.legs.append((now - arrival) / 1e6)
+        self.rtts.append((now - sent) / 1e6)
+        self.received += 1
 
-    try:
-        bus.subscribe_raw(_PONG, on_pong)
-        pub = bus.publisher(_PING, reliable=True, express=True)
-        echo.wait_ready(20.0)
-        if not pub.wait_for_subscribers(10.0):
+    def _ping(self, _k: int = 0, _i: int = 0) -> None:
+        self.sent += 1
+        self.pub.put_bytes(b"%d %s" % (time.monotonic_ns(), self._PAD))
+
+    def setup(self) -> None:
+        self.echo.wait_ready(20.0)
+        if not self.pub.wait_for_subscribers(10.0):
             raise RuntimeError("raw: the echo peer did not subscribe")
-        # warm-up round trips (connection set-up, first allocations) are not counted
-        pad = b"x" * 100  # about the size of an encoded Uwb
-        for _ in range(20):
-            pub.put_bytes(b"%d %s" % (time.monotonic_ns(), pad))
+        for _ in range(20):  # warm-up round trips (connection set-up) are not counted
+            self._ping()
             time.sleep(0.005)
         deadline = time.monotonic() + 2.0
-        while count[0] < 20 and time.monotonic() < deadline:
+        while self.received < self.sent and time.monotonic() < deadline:
             time.sleep(0.01)
-        legs.clear()
-        rtts.clear()
-        count[0] = 0
+        self.legs.clear()
+        self.rtts.clear()
+        self.sent = self.received = 0
 
-        def send(_k: int, _i: int) -> None:
-            pub.put_bytes(b"%d %s" % (time.monotonic_ns(), pad))
+    def block(self, seconds: float) -> None:
+        _paced(self.n_streams, self.rate_hz, seconds, self.sync, self._ping)
 
-        _paced(n_streams, rate_hz, duration_s, sync, send)
-        got.wait(2.0)
-    finally:
-        echo.stop()
-    out: dict[str, Any] = percentiles(legs)
-    out.update(
-        samples=len(legs),
-        lost=expected - len(rtts),
-        rtt_p50_ms=percentiles(rtts)["p50_ms"],
-        rtt_p99_ms=percentiles(rtts)["p99_ms"],
-    )
-    return out
+    def result(self) -> dict[str, Any]:
+        deadline = time.monotonic() + 1.0
+        while self.received < self.sent and time.monotonic() < deadline:
+            time.sleep(0.01)
+        out: dict[str, Any] = percentiles(self.legs)
+        out.update(
+            samples=len(self.legs),
+            lost=self.sent - self.received,
+            rtt_p50_ms=percentiles(self.rtts)["p50_ms"],
+            rtt_p99_ms=percentiles(self.rtts)["p99_ms"],
+        )
+        return out
 
 
 def _trajectory(scenario: Any, t_s: float) -> list[tuple[float, float]]:
@@ -243,101 +255,116 @@ def _trajectory(scenario: Any, t_s: float) -> list[tuple[float, float]]:
     return [(a.start_pos_m[0] + d * ax / n, a.start_pos_m[1] + d * ay / n) for a in scenario.agents]
 
 
-def _pipeline(bus: Any, endpoint: str, scenario: Any, *, scenario_arg: str, n_agents: int,
-              rate_hz: float, duration_s: float, sync: bool) -> dict[str, Any]:
-    from swarm import keys
-    from swarm.messages import Control, Uwb, VelocityCmd
+class _Pipeline:
+    """Agent processes fed uwb samples; each cmd matched to its sample by src_t_ns."""
 
-    ids = list(scenario.ids)[:n_agents]
-    sw = scenario.swarm
-    published: dict[tuple[str, int], int] = {}
-    lat_ms: list[float] = []
-    timer_cmds = [0]
-    lock = threading.Lock()
+    def __init__(self, bus: Any, endpoint: str, scenario: Any, *, scenario_arg: str,
+                 n_agents: int, rate_hz: float, sync: bool) -> None:
+        from swarm import keys
+        from swarm.messages import Uwb, VelocityCmd
 
-    def on_cmd(_key: str, cmd: VelocityCmd) -> None:
+        self._uwb_cls = Uwb
+        self.bus, self.scenario, self.rate_hz, self.sync = bus, scenario, rate_hz, sync
+        self.ids = list(scenario.ids)[:n_agents]
+        self.published: dict[tuple[str, int], int] = {}
+        self.lat_ms: list[float] = []
+        self.timer_cmds = 0
+        self.modes: dict[str, int] = {}
+        self.n_pub = 0
+        self.index = 0
+        self.cpu_s = 0.0
+        self.block_s = 0.0
+        self.lock = threading.Lock()
+        self.seqs = [0] * len(self.ids)
+        sw = scenario.swarm
+        for a in self.ids:
+            bus.subscribe(keys.agent_key(sw, a, "cmd"), VelocityCmd, self._on_cmd)
+        self.pubs = [bus.publisher(keys.agent_key(sw, a, "uwb"), reliable=True, express=True)
+                     for a in self.ids]
+        self.agents = [
+            _Proc([sys.executable, "-m", "agents.daemon", "--id", a, "--scenario", scenario_arg,
+                   "--connect", endpoint])
+            for a in self.ids
+        ]
+
+    def _on_cmd(self, _key: str, cmd: Any) -> None:
         now = time.monotonic_ns()
-        if cmd.src_t_ns == 0:  # a timer hold or the final shutdown command: not a step
-            timer_cmds[0] += 1
-            return
-        modes[cmd.mode] = modes.get(cmd.mode, 0) + 1
-        with lock:
-            sent = published.pop((cmd.agent, cmd.src_t_ns), None)
-        if sent is not None:
-            lat_ms.append((now - sent) / 1e6)
+        with self.lock:
+            if cmd.src_t_ns == 0:  # a timer hold or the final shutdown command: not a step
+                self.timer_cmds += 1
+                return
+            self.modes[cmd.mode] = self.modes.get(cmd.mode, 0) + 1
+            sent = self.published.pop((cmd.agent, cmd.src_t_ns), None)
+            if sent is not None:
+                self.lat_ms.append((now - sent) / 1e6)
 
-    agents = [
-        _Proc([sys.executable, "-m", "agents.daemon", "--id", a, "--scenario", scenario_arg,
-               "--connect", endpoint])
-        for a in ids
-    ]
-    rss: dict[str, dict[str, float]] = {}
-    n_pub = [0]
-    modes: dict[str, int] = {}
-    try:
-        for a in ids:
-            bus.subscribe(keys.agent_key(sw, a, "cmd"), VelocityCmd, on_cmd)
-        pubs = [bus.publisher(keys.agent_key(sw, a, "uwb"), reliable=True, express=True)
-                for a in ids]
-        for p in agents:
+    def _send(self, k: int, i: int) -> None:
+        x, y = _trajectory(self.scenario, i / self.rate_hz)[k]
+        t_ns = time.time_ns()
+        msg = self._uwb_cls(agent=self.ids[k], t_ns=t_ns, seq=self.seqs[k],
+                            pos_m=(x, y, self.scenario.altitude_m), err_m=0.0)
+        self.seqs[k] += 1
+        with self.lock:
+            self.published[(self.ids[k], t_ns)] = time.monotonic_ns()
+        self.pubs[k].put(msg)
+        self.n_pub += 1
+
+    def setup(self) -> None:
+        from swarm import keys
+        from swarm.messages import Control
+
+        for p in self.agents:
             p.wait_ready(30.0)
-        for pub in pubs:
+        for pub in self.pubs:
             if not pub.wait_for_subscribers(10.0):
                 raise RuntimeError(f"pipeline: nobody subscribed {pub.key}")
-        bus.put(keys.ctl_key(sw), Control(issuer="bench", t_ns=time.time_ns(), seq=0,
-                                          action="start"))
-        seqs = [0] * len(ids)
+        self.bus.put(keys.ctl_key(self.scenario.swarm),
+                     Control(issuer="bench", t_ns=time.time_ns(), seq=0, action="start"))
 
-        def send(k: int, i: int) -> None:
-            t_s = i / rate_hz
-            x, y = _trajectory(scenario, t_s)[k]
-            t_ns = time.time_ns()
-            msg = Uwb(agent=ids[k], t_ns=t_ns, seq=seqs[k], pos_m=(x, y, scenario.altitude_m),
-                      err_m=0.0)
-            seqs[k] += 1
-            with lock:
-                published[(ids[k], t_ns)] = time.monotonic_ns()
-            pubs[k].put(msg)
-            n_pub[0] += 1
-
-        # warm-up second (first steps, connection set-up) is not counted
-        _paced(len(ids), rate_hz, 1.0, sync, send)
+    def warm(self) -> None:
+        """A warm-up second (first steps, neighbours' first poses), not counted."""
+        self.index = _paced(len(self.ids), self.rate_hz, 1.0, self.sync, self._send)
         deadline = time.monotonic() + 2.0
-        while published and time.monotonic() < deadline:
+        while self.published and time.monotonic() < deadline:
             time.sleep(0.01)
-        with lock:
-            published.clear()
-            lat_ms.clear()
-        n_pub[0] = 0
-        timer_before = timer_cmds[0]
-        modes.clear()
-        cpu0 = [_cpu_s(p.p.pid) for p in agents]
-        _paced(len(ids), rate_hz, duration_s, sync, send)
-        cpu1 = [_cpu_s(p.p.pid) for p in agents]
+        with self.lock:
+            self.published.clear()
+            self.lat_ms.clear()
+            self.modes.clear()
+            self.timer_cmds = 0
+        self.n_pub = 0
+
+    def block(self, seconds: float) -> None:
+        cpu0 = sum(_cpu_s(p.p.pid) for p in self.agents)
+        self.index = _paced(len(self.ids), self.rate_hz, seconds, self.sync, self._send,
+                            first=self.index)
+        self.cpu_s += sum(_cpu_s(p.p.pid) for p in self.agents) - cpu0
+        self.block_s += seconds
+
+    def result(self) -> dict[str, Any]:
         deadline = time.monotonic() + 1.0
-        while published and time.monotonic() < deadline:
+        while self.published and time.monotonic() < deadline:
             time.sleep(0.01)
-        for a, p in zip(ids, agents, strict=True):
+        rss = {}
+        for a, p in zip(self.ids, self.agents, strict=True):
             cur, peak = _rss_mb(p.p.pid)
             rss[a] = {"rss_mb": cur, "hwm_mb": peak}
-        cpu_pct = [100.0 * (b - a) / duration_s for a, b in zip(cpu0, cpu1, strict=True)]
-        lost = len(published)
-        timer_during = timer_cmds[0] - timer_before
-    finally:
-        codes = [p.stop() for p in agents]
-    out: dict[str, Any] = percentiles(lat_ms)
-    out.update(
-        agents=len(ids),
-        rate_hz=rate_hz,
-        samples=n_pub[0],
-        received=len(lat_ms),
-        lost=lost,
-        timer_holds=timer_during,
-        agent_cpu_pct=sum(cpu_pct) / len(cpu_pct),
-        modes=modes,
-        exit_codes=codes,
-    )
-    return {"pipeline": out, "rss": rss}
+        with self.lock:
+            out: dict[str, Any] = percentiles(self.lat_ms)
+            out.update(
+                agents=len(self.ids),
+                rate_hz=self.rate_hz,
+                samples=self.n_pub,
+                received=len(self.lat_ms),
+                lost=len(self.published),
+                timer_holds=self.timer_cmds,
+                agent_cpu_pct=100.0 * self.cpu_s / max(self.block_s, 1e-9) / len(self.ids),
+                modes=dict(self.modes),
+            )
+        return {"pipeline": out, "rss": rss}
+
+    def stop(self) -> list[int | None]:
+        return [p.stop() for p in self.agents]
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -351,6 +378,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--agents", type=int, default=4, help="agent processes (default 4)")
     p.add_argument("--rate-hz", type=float, default=50.0, help="uwb rate per agent (50)")
     p.add_argument("--duration", type=float, default=10.0, help="measured seconds per phase (10)")
+    p.add_argument("--block", type=float, default=0.4, metavar="S",
+                   help="alternate raw and pipeline blocks of S seconds, so that both see "
+                   "the same background load (default 0.4 s, below the agents' stale age); "
+                   "0: one block each")
     p.add_argument("--sync", action="store_true",
                    help="publish all agents' samples at the same instant (default: interleaved)")
     p.add_argument("--_echo", metavar="ENDPOINT", help=argparse.SUPPRESS)
@@ -376,13 +407,31 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not (args.rate_hz > 0 and args.duration > 0):
         print("swarm bench latency: --rate-hz and --duration must be > 0", file=sys.stderr)
         return 2
+    if not (math.isfinite(args.block) and args.block >= 0):
+        print("swarm bench latency: --block must be >= 0", file=sys.stderr)
+        return 2
+    block_s = args.block if 0 < args.block < args.duration else args.duration
+    n_blocks = max(1, round(args.duration / block_s))
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     with Bus.open(BusOptions(listen=(endpoint,))) as bus:
-        raw = _raw(bus, endpoint, n_streams=args.agents, rate_hz=args.rate_hz,
-                   duration_s=args.duration, sync=args.sync)
-        pipe = _pipeline(bus, endpoint, scenario, scenario_arg=args.scenario,
-                         n_agents=args.agents, rate_hz=args.rate_hz, duration_s=args.duration,
-                         sync=args.sync)
+        floor = _RawFloor(bus, endpoint, n_streams=args.agents, rate_hz=args.rate_hz,
+                          sync=args.sync)
+        pipeline = _Pipeline(bus, endpoint, scenario, scenario_arg=args.scenario,
+                             n_agents=args.agents, rate_hz=args.rate_hz, sync=args.sync)
+        try:
+            floor.setup()
+            pipeline.setup()
+            for b in range(n_blocks):
+                floor.block(block_s)
+                if b == 0:  # right before the first pipeline block: no stale gap after it
+                    pipeline.warm()
+                pipeline.block(block_s)
+            raw = floor.result()
+            pipe = pipeline.result()
+        finally:
+            codes = pipeline.stop()
+            floor.echo.stop()
+    pipe["pipeline"]["exit_codes"] = codes
     rss = pipe["rss"]
     peak = max((v["hwm_mb"] for v in rss.values()), default=math.nan)
     current = max((v["rss_mb"] for v in rss.values()), default=math.nan)
@@ -400,7 +449,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             "nothing_lost": pipe["pipeline"]["lost"] == 0,
             "agent_rss_le_80_mb": peak <= 80.0,
         },
-        "interleaved": not args.sync,
+        "interleaved_tags": not args.sync,
+        "blocks": n_blocks,
+        "block_s": block_s,
     }
     if args.json:
         print(json.dumps(result, indent=2))
