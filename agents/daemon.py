@@ -828,7 +828,12 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``swarm agent``: run one agent daemon until SIGINT/SIGTERM (exit code 0)."""
+    """``swarm agent``: run one agent daemon until SIGINT/SIGTERM (exit code 0).
+
+    Prints ``ready agent <id> swarm <swarm>`` on stdout once every subscription and the
+    liveliness token are declared. Exit codes: 0 clean stop, 1 bus failure or a dead
+    worker, 2 bad arguments or scenario.
+    """
     from swarm import bus as busmod
     from swarm.config import ConfigError, load_scenario
 

@@ -31,7 +31,7 @@ import pytest
 from swarm import control, fov, keys
 from swarm.bus import Bus, BusOptions
 from swarm.config import load_scenario
-from swarm.messages import AgentStatus, Control, Pose, Uwb, VelocityCmd, encode
+from swarm.messages import AgentStatus, Control, Pose, Uwb, VehicleState, VelocityCmd, encode
 from swarm.sim import simulate
 
 pytestmark = pytest.mark.integration
@@ -157,6 +157,7 @@ class Swarm:
         self.bus.subscribe_liveliness(keys.alive_glob(SW), on_alive)
         self.uwb = {a: self.bus.publisher(keys.agent_key(SW, a, "uwb"), reliable=True) for a in IDS}
         self.feed = Feed(samples={a: {} for a in IDS}, seq=dict.fromkeys(IDS, 0))
+        self.yaw_by_state_seq: dict[str, dict[int, float]] = {a: {} for a in IDS}
         self.rng = np.random.default_rng(7)
         self.procs = [AgentProc(a, endpoint) for a in IDS]
 
@@ -197,6 +198,17 @@ class Swarm:
                 self.feed.seq[a] += 1
             if during is not None:
                 during()
+
+    def report_yaw(self, a: str, yaw_rad: float) -> None:
+        """Publish a VehicleState for ``a`` as its MAVLink bridge would, with a yaw."""
+        seq = len(self.yaw_by_state_seq[a])
+        self.yaw_by_state_seq[a][seq] = yaw_rad
+        self.bus.put(keys.agent_key(SW, a, "state"), VehicleState(
+            agent=a, t_ns=time.time_ns(), seq=seq, autopilot="ardupilot", mode="GUIDED",
+            armed=True, local_pos_m=None, local_vel_mps=None, yaw_rad=yaw_rad, lat_deg=None,
+            lon_deg=None, alt_m=None, scenario_pos_m=None, heartbeat_age_s=0.1, battery_v=None,
+            battery_pct=None, link_lost=0, link_received=1, rejected_signing=0, malformed=0,
+            watchdog="ok"), reliable=True)  # fmt: skip
 
     def steps(self, a: str) -> list[tuple[int, VelocityCmd]]:
         with self.rx.cond:
@@ -280,9 +292,11 @@ def verify_agent(s: Swarm, a: str) -> list[VelocityCmd]:
     for c in steps:
         pos, _ = published[c.src_t_ns]
         nbrs = {j: poses[j][seq].pos_m[:2] for j, seq in c.nbr_seq.items() if j != a}
+        # the own id in nbr_seq names the VehicleState whose yaw turned the sectors
+        yaw = s.yaw_by_state_seq[a][c.nbr_seq[a]] if a in c.nbr_seq else None
         started = c.mode != "idle"
         r = ctrl.step(
-            t_ns=c.src_t_ns, own_pos_m=pos[:2], neighbours_m=nbrs, yaw_rad=None,
+            t_ns=c.src_t_ns, own_pos_m=pos[:2], neighbours_m=nbrs, yaw_rad=yaw,
             started=started, hold_reason=c.reason if c.mode == "hold" else None,
             t_ref_s=(c.src_t_ns - t0) / 1e9 if started and t0 is not None else 0.0,
         )  # fmt: skip
@@ -302,8 +316,15 @@ def verify_agent(s: Swarm, a: str) -> list[VelocityCmd]:
 def test_cmds_equal_the_controller_for_the_same_inputs(swarm: Swarm) -> None:
     swarm.publish(0.5)  # idle: filters run, poses flow, commands are zero
     swarm.control("start")
-    swarm.publish(2.5)
+    swarm.publish(1.5)
+    # uav1's bridge reports a yaw 17 deg off the scenario's: its sectors turn with it
+    swarm.report_yaw("uav1", math.radians(17.0))
+    swarm.publish(1.0)
     swarm.wait_all_stepped()
+    turned = [c for _, c in swarm.steps("uav1") if "uav1" in c.nbr_seq]
+    assert 30 <= len(turned) <= 50, len(turned)
+    assert any(st.yaw_mismatch and st.yaw_rad == math.radians(17.0)
+               for st in swarm.rx.status["uav1"])  # fmt: skip
     for a in IDS:
         steps = verify_agent(swarm, a)
         idle = [c for c in steps if c.mode == "idle"]
@@ -320,7 +341,8 @@ def test_cmds_equal_the_controller_for_the_same_inputs(swarm: Swarm) -> None:
     assert set(leader.nbr_seq) == {"uav1", "uav2", "uav3"}  # collision candidates
     for a in IDS:
         st = swarm.rx.status[a][-2]  # the last one before the stream ended
-        assert st.mode == "track" and st.hold_reason == "" and not st.yaw_mismatch, st
+        assert st.mode == "track" and st.hold_reason == "", st
+        assert st.yaw_mismatch == (a == "uav1")
         assert 35.0 < st.loop_hz < 65.0, st
         targets = [SCENARIO.agents[j].id for i, j in SCENARIO.edges if IDS[i] == a]
         assert [lk.target for lk in st.links] == targets
