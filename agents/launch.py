@@ -57,6 +57,8 @@ ISSUER: Final[str] = "launcher"
 AIRBORNE_FRAC: Final[float] = 0.8
 #: A vehicle counts as landed below this height (when it has not disarmed yet), m.
 LANDED_M: Final[float] = 0.3
+#: how often a start/land Control is repeated until its effect shows (status, state)
+CONTROL_RESEND_S: Final[float] = 1.0
 #: The MAVLink bridge's defaults (its --cmd-timeout, --failsafe-timeout, --rate), scaled
 #: by --speed because the bridge measures them on the wall clock.
 BRIDGE_CMD_TIMEOUT_S: Final[float] = 0.5
@@ -402,8 +404,19 @@ class Launch:
                 raise bridge.child.failure(
                     f"did not get {detail} airborne (>= {target:.1f} m) within {timeout_s:.0f} s")
 
+    def _agent_modes(self) -> dict[str, str]:
+        from swarm.messages import AgentStatus
+
+        out: dict[str, str] = {}
+        for agent in self.ids:
+            view = self.model._agents.get(agent)
+            if view is not None and isinstance(view.status, AgentStatus):
+                out[agent] = view.status.mode
+        return out
+
     def wait_landed(self, timeout_s: float) -> bool:
         deadline = time.monotonic() + timeout_s
+        resend = time.monotonic() + CONTROL_RESEND_S
         while True:
             self.pump(0.05)
             heights = self._heights()
@@ -411,6 +424,10 @@ class Launch:
                       and (heights[a][1] is None or heights[a][1] > LANDED_M)]
             if not flying:
                 return True
+            # a one-shot put can be lost on a fresh zenoh route: repeat until it shows
+            if time.monotonic() >= resend:
+                resend = time.monotonic() + CONTROL_RESEND_S
+                self.send("land")
             if time.monotonic() > deadline or self.interrupts >= 2:
                 self.failures.append(f"not landed within {timeout_s:.0f} s: {', '.join(flying)}")
                 return False
@@ -423,6 +440,7 @@ class Launch:
         self.stats.started_mono_s = time.monotonic()
         self.flying = True
         self.send("start")
+        start_resend = time.monotonic() + CONTROL_RESEND_S
         end = self.stats.started_mono_s + wall_s
         columns = (TextColumn("[bold]flying"), BarColumn(), TextColumn("{task.description}"))
         interactive = self.console.is_terminal
@@ -436,6 +454,14 @@ class Launch:
                     break
                 self.pump(min(0.25, end - now))
                 self.check_children()
+                if start_resend and now >= start_resend:
+                    # repeated until every agent's status shows it left idle: a one-shot
+                    # put can be lost while a zenoh route is still being set up
+                    if all(self._agent_modes().get(a, "idle") != "idle" for a in self.ids):
+                        start_resend = 0.0
+                    else:
+                        start_resend = now + CONTROL_RESEND_S
+                        self.send("start")
                 text = self._progress_text(now)
                 progress.update(task, completed=min(wall_s, now - self.stats.started_mono_s),
                                 description=text)
