@@ -458,6 +458,8 @@ def parse_scenario(text: str, *, source: str = "<string>", force: bool = False) 
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(source, "", f"malformed TOML: {exc}") from None
+    except RecursionError:
+        raise ConfigError(source, "", "malformed TOML: nested too deeply") from None
     root = _Table(source, "", raw)
 
     sc = root.table("scenario")
@@ -469,7 +471,9 @@ def parse_scenario(text: str, *, source: str = "<string>", force: bool = False) 
         raise sc.err("swarm", str(exc)) from None
     duration_s = sc.number("duration_s", 90.0, _positive)
     seed = sc.integer("seed", 0)
-    control_rate_hz = sc.number("control_rate_hz", 50.0, _positive)
+    if not 0 <= seed < 2**63:
+        raise sc.err("seed", f"must be in [0, 2^63), got {seed}")
+    control_rate_hz = sc.number("control_rate_hz", 50.0, _within(0.1, 10_000))
     altitude_m = sc.number("altitude_m", 5.0, _positive)
     sc.finish()
 
@@ -512,8 +516,8 @@ def parse_scenario(text: str, *, source: str = "<string>", force: bool = False) 
     rt = root.table("reference")
     kind = rt.string("kind", "cosine", ("cosine", "constant", "waypoints"))
     axis = rt.vector("axis", [0.0, 1.0])
-    if math.hypot(*axis) == 0:
-        raise rt.err("axis", "must be a non-zero direction")
+    if not 1e-9 < math.hypot(*axis) < 1e150:
+        raise rt.err("axis", f"must be a direction of finite, non-zero length, got {list(axis)}")
     wps_raw = rt._get("waypoints_m", [])
     if not isinstance(wps_raw, list):
         raise rt.err("waypoints_m", f"expected a list of [x, y] points, got {wps_raw!r}")
@@ -522,9 +526,12 @@ def parse_scenario(text: str, *, source: str = "<string>", force: bool = False) 
         if (
             not isinstance(p, list)
             or len(p) != 2
-            or not all(isinstance(x, int | float) and not isinstance(x, bool) for x in p)
+            or not all(
+                isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+                for x in p
+            )
         ):
-            raise rt.err(f"waypoints_m[{k}]", f"expected [x_m, y_m], got {p!r}")
+            raise rt.err(f"waypoints_m[{k}]", f"expected finite [x_m, y_m], got {p!r}")
         wps.append((float(p[0]), float(p[1])))
     if kind == "waypoints" and not wps:
         raise rt.err("waypoints_m", "kind = 'waypoints' needs at least one waypoint")

@@ -316,8 +316,11 @@ def _first_non_finite(value: Any, path: str) -> tuple[str, Any] | None:
 _MSGSPEC_AT = re.compile(
     r"^(?P<reason>.*?)(?: - at `(?P<where>[^`]*)`(?: in `(?P<outer>[^`]*)`)?)?$"
 )
-_UNKNOWN = re.compile(r"^Object contains unknown field `(?P<name>[^`]*)`$")
-_MISSING = re.compile(r"^Object missing required field `(?P<name>[^`]*)`$")
+# greedy names: a field name may itself contain backticks
+_UNKNOWN = re.compile(r"^Object contains unknown field `(?P<name>.*)`$", re.DOTALL)
+_MISSING = re.compile(r"^Object missing required field `(?P<name>.*)`$", re.DOTALL)
+#: longest reason kept in an error: msgspec quotes the refused value, which may be huge
+_MAX_REASON = 200
 
 
 def _translate(type_name: str, err: msgspec.MsgspecError) -> MessageError:
@@ -343,6 +346,10 @@ def _translate(type_name: str, err: msgspec.MsgspecError) -> MessageError:
         )
     elif reason == "Number out of range":
         reason = "expected a finite number, got a number outside the float64 range"
+    if len(reason) > _MAX_REASON:
+        reason = reason[: _MAX_REASON - 1] + "…"
+    if len(path) > _MAX_REASON:
+        path = path[: _MAX_REASON - 1] + "…"
     return MessageError(type_name, path, prefix + reason[:1].lower() + reason[1:])
 
 
