@@ -95,6 +95,17 @@ _STEP = Generator[None, None, Any]  # a sequencer step: resumed once per loop tu
 _IDLE_WAIT_S: Final[float] = 0.05
 
 
+
+def _finite(kind: str, values: tuple[float, ...]) -> tuple[float, ...]:
+    """``values`` if all are finite; a ValueError naming the message otherwise.
+
+    A NaN stored in the telemetry would make every later VehicleState unencodable, so
+    such a message is refused (and counted malformed) instead.
+    """
+    if not all(math.isfinite(v) for v in values):
+        raise ValueError(f"{kind}: non-finite field in {values}")
+    return values
+
 class BridgeError(RuntimeError):
     """The bridge cannot go on (no heartbeat, EKF never ready, take-off not reached)."""
 
@@ -340,6 +351,7 @@ class MavlinkBridge:
                     log.warning("bad %s ignored: %s", msg.get_type(), err)
 
     def _handle(self, msg: Any) -> None:
+        """Fold one autopilot message into the telemetry; ValueError: counted malformed."""
         kind = msg.get_type()
         src = (msg.get_srcSystem(), msg.get_srcComponent())
         if kind == "HEARTBEAT":
@@ -362,15 +374,17 @@ class MavlinkBridge:
         if kind == "COMMAND_ACK":
             self._acks[msg.command] = (msg.result, time.monotonic())
         elif kind == "LOCAL_POSITION_NED":
-            self.tel.local_pos_m = ned_to_enu((msg.x, msg.y, msg.z))
-            self.tel.local_vel_mps = ned_to_enu((msg.vx, msg.vy, msg.vz))
+            pos = _finite(kind, (msg.x, msg.y, msg.z))
+            vel = _finite(kind, (msg.vx, msg.vy, msg.vz))
+            self.tel.local_pos_m = ned_to_enu(pos)
+            self.tel.local_vel_mps = ned_to_enu(vel)
         elif kind == "GLOBAL_POSITION_INT":
             self.tel.lat_deg = msg.lat / 1e7
             self.tel.lon_deg = msg.lon / 1e7
             self.tel.alt_m = msg.alt / 1000.0
             self.tel.relative_alt_m = msg.relative_alt / 1000.0
         elif kind == "ATTITUDE":
-            self.tel.yaw_rad = yaw_ned_to_enu(msg.yaw)
+            self.tel.yaw_rad = yaw_ned_to_enu(_finite(kind, (msg.yaw,))[0])
         elif kind == "SYS_STATUS":
             mv, pct = msg.voltage_battery, msg.battery_remaining
             self.tel.battery_v = mv / 1000.0 if mv != 65535 else None

@@ -263,7 +263,7 @@ class SimVehicle:
             self.writer.peer = addr
             try:
                 self._handle(msg, t_s, t_ns)
-            except (ValueError, TypeError, OverflowError) as err:  # NaN fields and the like
+            except (ValueError, TypeError, ArithmeticError) as err:  # NaN fields and the like
                 self.counters.malformed += 1
                 log.warning("vehicle %s: bad %s ignored: %s", self.agent_id, msg.get_type(), err)
 
@@ -336,6 +336,10 @@ class SimVehicle:
             ekf_msg = (R.MAVLINK_MSG_ID_ESTIMATOR_STATUS if self.px4
                        else R.MAVLINK_MSG_ID_EKF_STATUS_REPORT)
             if msg_id not in _STREAMABLE and msg_id != ekf_msg:
+                self._ack(cmd, R.MAV_RESULT_DENIED)
+                return
+            if not math.isfinite(interval_us) or (interval_us < 0 and interval_us != -1):
+                # MAVLink: -1 disables, 0 asks for the default rate; nothing else below 0
                 self._ack(cmd, R.MAV_RESULT_DENIED)
                 return
             if interval_us < 0:
