@@ -31,6 +31,7 @@ from typing import BinaryIO, Final
 
 import zstandard
 from mcap.data_stream import ReadDataStream, RecordBuilder
+from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.records import (
     Attachment,
@@ -396,6 +397,8 @@ def _chunk_records(records: bytes, path: str, where: int) -> Iterator[tuple[int,
 
 
 _DCTX = zstandard.ZstdDecompressor()
+#: no chunk of ours comes near this; a larger claim is a corrupt header, not a chunk
+_MAX_CHUNK_BYTES = 1 << 31
 
 
 def _decompress_chunk(body: memoryview | bytes, path: str, where: int,
@@ -407,10 +410,16 @@ def _decompress_chunk(body: memoryview | bytes, path: str, where: int,
     off = _CHUNK_HEAD.size
     (clen,) = _U32.unpack_from(body, off)
     off += 4
+    if off + clen + 8 > len(body):
+        raise McapFormatError(path, f"chunk at offset {where}: compression name runs past "
+                                    "the chunk (corrupt header)")
     compression = bytes(body[off:off + clen]).decode("utf-8", "replace")
     off += clen
     (dlen,) = _U64.unpack_from(body, off)
     off += 8
+    if size > _MAX_CHUNK_BYTES:
+        raise McapFormatError(path, f"chunk at offset {where}: claims {size} uncompressed "
+                                    f"bytes (more than {_MAX_CHUNK_BYTES}: corrupt header)")
     data = body[off:off + dlen]
     if len(data) != dlen:
         raise McapFormatError(path, f"chunk at offset {where}: data cut short")
@@ -616,8 +625,14 @@ def open_recording(path: str | os.PathLike[str]) -> Recording:
                 raise McapFormatError(p, result.error + recover_hint)
             return result.as_recording(p, buf, f)
         channels = _resolve(p, raw_channels, schemas)
-        metadata = [_read_metadata(p, buf, m) for m in metadata_idx]
-        attachments = [_read_attachment(p, buf, a) for a in attachment_idx]
+        try:
+            metadata = [_read_metadata(p, buf, m) for m in metadata_idx]
+            attachments = [_read_attachment(p, buf, a) for a in attachment_idx]
+        except (struct.error, UnicodeDecodeError, ValueError, McapError) as err:
+            if isinstance(err, McapFormatError):
+                raise
+            raise McapFormatError(p, f"metadata or attachment does not parse ({err})"
+                                     f"{recover_hint}") from None
         return Recording(p, channels, metadata, attachments, stats, chunks, buf, f)
     except BaseException:
         f.close()
@@ -656,7 +671,15 @@ def _read_metadata(p: str, buf: mmap.mmap | bytes, idx: MetadataIndex
 
 def _read_attachment(p: str, buf: mmap.mmap | bytes, idx: AttachmentIndex
                      ) -> tuple[str, str, bytes]:
-    a = _parse(Attachment, _record_at(p, buf, idx.offset, Opcode.ATTACHMENT))
+    body = _record_at(p, buf, idx.offset, Opcode.ATTACHMENT)
+    # the CRC covers every field before it: a flipped byte in the attached scenario
+    # must not go unnoticed, since the report judges the flight against it
+    if len(body) >= 4:
+        (crc,) = _U32.unpack_from(body, len(body) - 4)
+        if crc != 0 and zlib.crc32(body[:-4]) != crc:
+            raise McapFormatError(p, f"attachment at offset {idx.offset}: CRC mismatch "
+                                     "(corrupt data)")
+    a = _parse(Attachment, body)
     return a.name, a.media_type, bytes(a.data)  # type: ignore[attr-defined]
 
 

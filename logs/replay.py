@@ -129,7 +129,12 @@ def load_recorded_scenario(rec: Recording, override: str | None = None) -> Any:
         return load_scenario(override)
     for name, _media, data in rec.attachments:
         if name == "scenario.toml":
-            return parse_scenario(data.decode("utf-8"), source=f"{rec.path}:scenario.toml")
+            try:
+                text = data.decode("utf-8")
+            except UnicodeDecodeError as err:
+                raise ValueError(f"{rec.path}: scenario.toml attachment is not UTF-8 "
+                                 f"({err})") from None
+            return parse_scenario(text, source=f"{rec.path}:scenario.toml")
     raise ValueError(f"{rec.path}: no scenario.toml attachment (record with --scenario, "
                      "or pass --scenario)")
 
