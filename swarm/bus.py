@@ -234,13 +234,32 @@ def _config(opts: BusOptions) -> zenoh.Config:
     return config
 
 
-class Publisher:
+class _Declared:
+    """A zenoh declaration owned by a Bus: undeclared explicitly, by ``with``, or on close."""
+
+    def __init__(self, bus: Bus, inner: Any) -> None:
+        self._bus = bus
+        self._inner = inner
+
+    def undeclare(self) -> None:
+        """Withdraw the declaration; idempotent."""
+        self._bus._forget(self)
+        with contextlib.suppress(zenoh.ZError):
+            self._inner.undeclare()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.undeclare()
+
+
+class Publisher(_Declared):
     """A declared publisher on one key; :meth:`put` validates, encodes and sends a message."""
 
     def __init__(self, bus: Bus, key: str, inner: Any, *, reliable: bool,
                  expected: type[msgspec.Struct] | None) -> None:
-        self._bus = bus
-        self._inner = inner
+        super().__init__(bus, inner)
         self.key = key
         self.reliable = reliable
         self._expected = expected
@@ -304,53 +323,27 @@ class Publisher:
             with contextlib.suppress(zenoh.ZError):
                 listener.undeclare()
 
-    def undeclare(self) -> None:
-        """Undeclare the publisher (also done by :meth:`Bus.close`); idempotent."""
-        self._bus._forget(self)
-        with contextlib.suppress(zenoh.ZError):
-            self._inner.undeclare()
 
+class Subscription(_Declared):
+    """Handle of a subscriber (typed, raw or liveliness); undeclare it or close the bus.
 
-class Subscription:
-    """Handle of a subscriber (typed, raw or liveliness); undeclare it or close the bus."""
+    ``undeclare`` must not be called from this subscriber's own callback.
+    """
 
     def __init__(self, bus: Bus, key_expr: str, inner: Any) -> None:
-        self._bus = bus
-        self._inner = inner
+        super().__init__(bus, inner)
         self.key_expr = key_expr
 
-    def undeclare(self) -> None:
-        """Stop receiving; idempotent. Must not be called from this subscriber's callback."""
-        self._bus._forget(self)
-        with contextlib.suppress(zenoh.ZError):
-            self._inner.undeclare()
 
-    def __enter__(self) -> Self:
-        return self
+class LivelinessToken(_Declared):
+    """A liveliness token: alive for others while declared and the session is open.
 
-    def __exit__(self, *_exc: object) -> None:
-        self.undeclare()
-
-
-class LivelinessToken:
-    """A liveliness token: alive for others while declared and the session is open."""
+    ``undeclare`` withdraws it (subscribers see ``alive=False``).
+    """
 
     def __init__(self, bus: Bus, key: str, inner: Any) -> None:
-        self._bus = bus
-        self._inner = inner
+        super().__init__(bus, inner)
         self.key = key
-
-    def undeclare(self) -> None:
-        """Withdraw the token (subscribers see ``alive=False``); idempotent."""
-        self._bus._forget(self)
-        with contextlib.suppress(zenoh.ZError):
-            self._inner.undeclare()
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(self, *_exc: object) -> None:
-        self.undeclare()
 
 
 class Bus:
