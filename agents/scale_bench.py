@@ -1,82 +1,187 @@
 """Scale benchmark for ``swarm up`` (run by hand, not in CI; it prints figures).
 
 ``python -m agents.scale_bench --agents 8,16,24 [--duration 60] [--out DIR]`` writes a
-scenario for each N with ``swarm scenario new --agents N``, runs ``swarm up`` on it (one
-agent and one bridge process per UAV, simulated vehicles, recorder) and prints, from the
-recording: links held, smallest margin, command latency (``cmd.t_ns - cmd.src_t_ns``:
-UWB sample stamped by the vehicles -> command published by the agent, same host clock)
-p50/p99/max, the UWB -> recorder latency p99, loss, and the launcher's exit code and
-wall time. A size passes when every link held and the command latency p99 <= 10 ms.
+scenario for each N with ``swarm scenario new --agents N --layout grid``, runs ``swarm up``
+on it (one agent and one bridge process per UAV, simulated vehicles, recorder) and prints:
+
+- links held and the smallest margin (the report's verdict, computed from the MCAP);
+- the command latency that matters, ``latency_ms.pipeline`` of the report: the UWB sample
+  seen by the recorder -> the command computed from it seen by the recorder, both on the
+  recorder's clock (p50/p99/max), and the hold/stale event counts;
+- CPU per process type during the flight (from ``start`` to ``land``), sampled from
+  ``/proc/<pid>/stat`` of the launcher's children: % of one core per process (mean over
+  the processes of that type) and the type's total, plus the machine's load.
+
+A size passes when every link held and the pipeline latency p99 <= 10 ms.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 P99_LIMIT_MS = 10.0
+_CLK_TCK = os.sysconf("SC_CLK_TCK")
+#: (role, words that identify it in a child's argv), first match wins
+_ROLES = (("vehicles", " vehicles "), ("bridge", " bridge mavlink "), ("agent", " agent "),
+          ("recorder", " record "), ("report", " report "), ("router", " router "))
 
 
-def _latency_figures(mcap_path: Path) -> dict[str, Any]:
-    """Command latency percentiles (ms) of the flight recorded in ``mcap_path``."""
-    from logs._mcapio import open_recording
-    from logs.report import load_flight
+def _role(cmdline: str) -> str:
+    for role, words in _ROLES:
+        if words in cmdline:
+            return role
+    return "other"
 
-    with open_recording(str(mcap_path)) as rec:
-        fd = load_flight(rec)
-    step, e2e = [], []
-    for meta in fd.cmd_meta.values():
-        for log_ns, _mode, _reason, t_ns, src in meta:
-            if src:
-                step.append(t_ns - src)
-                e2e.append(log_ns - src)
-    out: dict[str, Any] = {"n_cmds": len(step)}
-    for name, vals in (("cmd", step), ("uwb_to_recorder", e2e)):
-        arr = np.asarray(vals, dtype=np.float64) / 1e6
-        if arr.size:
-            out[name] = {"p50": float(np.percentile(arr, 50)),
-                         "p99": float(np.percentile(arr, 99)), "max": float(arr.max())}
+
+def _children(ppid: int) -> dict[int, str]:
+    """pid -> argv (space-joined) of the live children of ``ppid``."""
+    out = {}
+    for entry in os.scandir("/proc"):
+        if not entry.name.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry.name}/stat") as f:
+                stat = f.read()
+            if int(stat.rsplit(")", 1)[1].split()[1]) != ppid:
+                continue
+            with open(f"/proc/{entry.name}/cmdline", "rb") as f:
+                out[int(entry.name)] = " " + f.read().replace(b"\0", b" ").decode(errors="replace")
+        except (OSError, ValueError, IndexError):
+            continue
     return out
+
+
+def _cpu_ticks(pid: int) -> int | None:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return int(fields[11]) + int(fields[12])  # utime + stime
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+class CpuSampler:
+    """CPU time of the launcher and its children between :meth:`begin` and :meth:`end`."""
+
+    def __init__(self, launcher_pid: int) -> None:
+        self.pid = launcher_pid
+        self._t0: float | None = None
+        self._first: dict[int, tuple[str, int]] = {}
+        self.result: dict[str, Any] = {}
+
+    def begin(self) -> None:
+        procs = _children(self.pid)
+        procs[self.pid] = " launcher "
+        self._t0 = time.monotonic()
+        self._load0 = os.getloadavg()[0]
+        for pid, cmd in procs.items():
+            ticks = _cpu_ticks(pid)
+            if ticks is not None:
+                self._first[pid] = ("launcher" if pid == self.pid else _role(cmd), ticks)
+
+    def end(self) -> None:
+        if self._t0 is None:
+            return
+        wall_s = time.monotonic() - self._t0
+        per_role: dict[str, list[float]] = {}
+        for pid, (role, t0) in self._first.items():
+            t1 = _cpu_ticks(pid)
+            if t1 is None:
+                continue
+            per_role.setdefault(role, []).append((t1 - t0) / _CLK_TCK / wall_s * 100.0)
+        self.result = {
+            "window_s": wall_s,
+            "load1": os.getloadavg()[0],
+            "roles": {r: {"n": len(v), "mean_pct": sum(v) / len(v), "total_pct": sum(v)}
+                      for r, v in sorted(per_role.items())},
+            "total_pct": sum(sum(v) for v in per_role.values()),
+        }
 
 
 def run_one(n: int, duration_s: float, out_root: Path) -> dict[str, Any]:
     out_root.mkdir(parents=True, exist_ok=True)
     scenario = out_root / f"swarm{n}.toml"
     subprocess.run([sys.executable, "-m", "swarm.cli", "scenario", "new", "--agents", str(n),
-                    "--out", str(scenario)], check=True, capture_output=True, timeout=120)
+                    "--layout", "grid", "--out", str(scenario)],
+                   check=True, capture_output=True, timeout=120)
     run_dir = out_root / f"run{n}"
     t0 = time.monotonic()
-    done = subprocess.run([sys.executable, "-m", "swarm.cli", "up", str(scenario), "--duration",
-                           str(duration_s), "--out", str(run_dir), "--json"],
-                          capture_output=True, text=True, timeout=600 + 20 * n, check=False)
-    wall_s = time.monotonic() - t0
-    result: dict[str, Any] = {"agents": n, "exit_code": done.returncode, "wall_s": wall_s}
+    proc = subprocess.Popen([sys.executable, "-m", "swarm.cli", "up", str(scenario),
+                             "--duration", str(duration_s), "--out", str(run_dir), "--json"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    sampler = CpuSampler(proc.pid)
+    console: list[str] = []
+
+    def watch() -> None:  # the launcher's progress lines mark the flight window
+        assert proc.stderr is not None
+        for line in proc.stderr:
+            console.append(line)
+            if "sent start" in line:
+                sampler.begin()
+            elif "sent land" in line and not sampler.result:
+                sampler.end()
+
+    watcher = threading.Thread(target=watch, name="scale-bench-console", daemon=True)
+    watcher.start()
+    out_lines: list[str] = []
+    reader = threading.Thread(target=lambda: out_lines.extend(proc.stdout or ()),
+                              name="scale-bench-stdout", daemon=True)
+    reader.start()
     try:
-        last = json.loads(done.stdout.strip().splitlines()[-1])
+        proc.wait(timeout=600 + 20 * n)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(10)
+    watcher.join(5)
+    reader.join(5)
+    stdout = "".join(out_lines)
+    wall_s = time.monotonic() - t0
+    result: dict[str, Any] = {"agents": n, "exit_code": proc.returncode, "wall_s": wall_s,
+                              "cpu": sampler.result}
+    try:
+        last = json.loads(stdout.strip().splitlines()[-1])
     except (IndexError, ValueError):
-        result["error"] = done.stderr[-2000:]
+        result["error"] = "".join(console)[-2000:]
         return result
+    verdict = last.get("verdict") or {}
     result["links_held"] = last.get("links_held")
     result["min_margin_m"] = last.get("min_margin_m")
     result["failures"] = last.get("failures")
-    verdict = last.get("verdict") or {}
+    result["events"] = verdict.get("events")
     loss = verdict.get("loss") or {}
-    result["lost"] = sum(v.get("lost", 0) for v in loss.values())
+    # status is latest-wins (may drop under congestion); the rest must not be lost
+    result["lost"] = sum(v.get("lost", 0) for k, v in loss.items() if not k.endswith("/status"))
     result["received"] = sum(v.get("received", 0) for v in loss.values())
-    mcap_path = run_dir / "run.mcap"
-    if mcap_path.is_file():
-        result["latency_ms"] = _latency_figures(mcap_path)
-    p99 = result.get("latency_ms", {}).get("cmd", {}).get("p99")
+    result["latency_ms"] = verdict.get("latency_ms") or {}
+    p99 = (result["latency_ms"].get("pipeline") or {}).get("p99")
     result["pass"] = bool(result["links_held"] and p99 is not None and p99 <= P99_LIMIT_MS)
     return result
+
+
+def _line(r: dict[str, Any]) -> str:
+    nan = float("nan")
+    pipe = (r.get("latency_ms") or {}).get("pipeline") or {}
+    roles = (r.get("cpu") or {}).get("roles") or {}
+    cpu = "  ".join(f"{k} {v['mean_pct']:.0f}%x{v['n']}" for k, v in roles.items())
+    ev = r.get("events") or {}
+    return (f"N={r['agents']:3d} pass={r.get('pass')} exit={r['exit_code']} "
+            f"links_held={r.get('links_held')} min_margin={r.get('min_margin_m')} "
+            f"pipeline p50/p99/max={pipe.get('p50', nan):.2f}/{pipe.get('p99', nan):.2f}/"
+            f"{pipe.get('max', nan):.1f} ms  hold/stale={ev.get('hold')}/{ev.get('stale')}  "
+            f"cpu[{cpu}] total {(r.get('cpu') or {}).get('total_pct', nan):.0f}%  "
+            f"load {(r.get('cpu') or {}).get('load1', nan):.1f}  wall {r['wall_s']:.0f} s")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -88,14 +193,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     sizes = [int(x) for x in ns.agents.split(",") if x.strip()]
     for n in sizes:
         r = run_one(n, ns.duration, Path(ns.out))
-        lat = r.get("latency_ms", {})
-        cmd, e2e = lat.get("cmd", {}), lat.get("uwb_to_recorder", {})
-        nan = float("nan")
-        print(f"N={n:3d} pass={r.get('pass')} exit={r['exit_code']} "
-              f"links_held={r.get('links_held')} min_margin={r.get('min_margin_m')} "
-              f"cmd p50/p99/max={cmd.get('p50', nan):.2f}/{cmd.get('p99', nan):.2f}/"
-              f"{cmd.get('max', nan):.1f} ms  uwb->rec p99={e2e.get('p99', nan):.2f} ms"
-              f"  lost {r.get('lost')}/{r.get('received')}  wall {r['wall_s']:.0f} s", flush=True)
+        print(_line(r), flush=True)
         print(json.dumps(r), flush=True)
     return 0
 
