@@ -280,6 +280,11 @@ class MonitorModel:
             view = self._agents[agent]
             if view.alive is False and view.ever_alive:
                 out.append(Alarm("crit", "lost", agent, f"{agent} lost (liveliness token gone)"))
+            elif view.expected and view.alive is not True and view.last_s:
+                # Its UAV is heard (bridge state, its own old data) but no agent token is:
+                # a monitor started after the agent died must say so too.
+                out.append(Alarm("crit", "lost", agent,
+                                 f"{agent} lost (no liveliness token, its UAV is heard)"))
             for role, alive in sorted(view.processes.items()):
                 if not alive:
                     out.append(Alarm("crit", "lost", agent, f"{agent} {role} process lost"))

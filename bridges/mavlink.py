@@ -509,10 +509,20 @@ class MavlinkBridge:
 
     def _ardupilot_takeoff(self) -> _STEP:
         cfg = self.cfg
+        # A restarted bridge may find its vehicle flying: ArduCopter refuses NAV_TAKEOFF
+        # unless landed, so then GUIDED (and the stream) is all it takes to pick up again.
+        end = time.monotonic() + 2.0
+        while self._altitude() is None and time.monotonic() < end:
+            yield
+        alt = self._altitude()
+        airborne = (self.tel.armed and alt is not None and cfg.takeoff_alt_m is not None
+                    and alt >= 0.5 * cfg.takeoff_alt_m)
         yield from self._set_mode_step("GUIDED")
         yield from self.command(R.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,))
         log.info("%s: armed", cfg.agent_id)
-        if cfg.takeoff_alt_m is not None:
+        if airborne:
+            log.info("%s: already airborne at %.2f m: no take-off", cfg.agent_id, alt)
+        elif cfg.takeoff_alt_m is not None:
             # within DISARM_DELAY of arming, or ArduCopter disarms again
             yield from self.command(R.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, math.nan, 0, 0,
                                                             cfg.takeoff_alt_m))

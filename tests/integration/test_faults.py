@@ -1,0 +1,185 @@
+"""Faults the swarm must survive: each test flies the paper scenario with real processes
+(simulated vehicles, MAVLink bridges, agents, recorders, zenoh on 127.0.0.1), injects one
+fault, and ends with the swarm landed, every process stopped, and the recording read back:
+no seq gap on any reliable key (uwb, pose, cmd, ctl) and ``swarm report --json`` saying
+every link held.
+
+Times are wall seconds at ``--speed 2`` (the launcher's scaling: stale 0.25 s, bridge cmd
+timeout 0.25 s, setpoints at 40 Hz). The bridges' LAND failsafe (``--failsafe-timeout``)
+is set to 8 s wall in the tests that restart a process, so that the restart (a Python
+process with numpy and zenoh: ~1-3 s on two loaded cores) comes back before the vehicle
+lands; with the launcher's default at this speed (1 s) a restarted agent finds its
+vehicle landing (see test_agent_restart_races_the_default_failsafe for the numbers).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import pytest
+from _swarm import (
+    assert_nothing_lost,
+    monitor_snapshot,
+    report_json,
+    speed_mps,
+    start_monitor,
+    swarm,
+    trace_records,
+)
+
+pytestmark = [pytest.mark.integration, pytest.mark.slow]
+
+LEADER = "uav4"  # paper: sensing chain uav1 -> uav2 -> uav3 -> uav4, uav4 the leader
+
+LEADER_INDEX = 3  # its vehicle, 0-based
+
+
+def _held(verdict: dict[str, object]) -> None:
+    assert verdict["links_held"] is True, verdict
+    links = verdict["links"]
+    assert isinstance(links, dict), verdict
+    assert set(links) == {"uav1->uav2", "uav2->uav3", "uav3->uav4"}, links
+    assert all(v["held"] for v in links.values()), links  # type: ignore[index]
+
+
+@pytest.mark.timeout(150)
+def test_sigkill_agent_zero_velocity_hold_lost_then_rejoin(tmp_path: Path) -> None:
+    mcap = tmp_path / "run.mcap"
+    victim, sensor, index = "uav3", "uav2", 2  # uav2 senses uav3
+    with swarm(tmp_path, recorders={"recorder": mcap}, failsafe_timeout_s=8.0) as s:
+        s.up()
+        s.start_flying()
+        obs = s.obs
+        assert obs is not None
+        # Kill it while the leader slows down (its cosine reference near the end of the
+        # first quarter period, 0.1-0.3 m/s), so that the leader, which flies on until the
+        # ground holds everyone, pulls the dead agent's link little.
+        obs.wait("the leader slowing to 0.1-0.3 m/s", lambda: 0.1 < speed_mps(
+            obs.last(LEADER, "cmd").vel_mps) < 0.3, 15.0)
+        s.wait_tracking(time.monotonic_ns() - 200_000_000)
+        moving = obs.last(victim, "cmd")
+        assert moving.mode == "track" and speed_mps(moving.vel_mps) > 0.02, moving
+        t_kill = s.kill(f"agent-{victim}")
+
+        # 1. Its bridge zeroes the velocity within the cmd timeout (+ one setpoint period).
+        budget_s = s.cmd_timeout_s + 1.0 / s.rate_hz + 0.15
+
+        def first_zero() -> dict[str, object] | None:
+            sps = [r for r in trace_records(s.trace, "sp", index) if r["t_ns"] >= t_kill]
+            for r in sps:
+                if all(abs(c) < 1e-9 for c in r["vel_ned"]):  # type: ignore[union-attr]
+                    return r
+            return None
+
+        zero = obs.wait("a zero setpoint from the dead agent's bridge", first_zero, 5.0)
+        dt_zero_s = (zero["t_ns"] - t_kill) / 1e9
+        assert dt_zero_s <= budget_s, f"zero setpoint {dt_zero_s:.3f} s after SIGKILL"
+        obs.wait("watchdog=zero in the bridge's state", lambda: obs.first_since(
+            victim, "state", t_kill, lambda st: st.watchdog == "zero"), 3.0)
+
+        # 2. The agent that senses it holds, and says why.
+        hold = obs.wait(f"{sensor} in HOLD naming {victim} stale", lambda: obs.first_since(
+            sensor, "status", t_kill,
+            lambda st: st.mode == "hold" and victim in st.hold_reason
+            and "stale" in st.hold_reason), 3.0)
+        hold_after_s = (hold[0] - t_kill) / 1e9
+        # The ground's answer to a lost agent: hold everyone until it is back (the leader
+        # would fly on and pull on the dead agent's link).
+        obs.send("hold")
+        # ... and the vehicle stops (its reported velocity).
+        obs.wait("the dead agent's vehicle at rest", lambda: obs.first_since(
+            victim, "state", t_kill, lambda st: speed_mps(st.local_vel_mps) < 0.05), 5.0)
+
+        # 3. The monitor (started now, as an operator would) shows it lost.
+        snap = monitor_snapshot(s, start_monitor(s, wait_s=1.5))
+        lost = [a for a in snap["alarms"] if a["kind"] == "lost" and a["agent"] == victim]
+        assert lost, snap["alarms"]
+
+        # 4. Same command line again: it rejoins. It is idle until told to start (the safe
+        # default for a new process); start (ignored by the others) and resume everyone.
+        t_restart = time.monotonic_ns()
+        s.restart(f"agent-{victim}")
+        st = obs.last(victim, "state")
+        assert st.watchdog in ("zero", "ok") and st.armed, st  # not landing: failsafe not hit
+        t_rejoin = time.monotonic_ns()
+        obs.send("start", victim)
+        obs.send("resume")
+        s.wait_tracking(t_rejoin)
+        obs.wait("the bridge streaming its agent's commands again", lambda: obs.first_since(
+            victim, "state", t_rejoin, lambda st: st.watchdog == "ok"), 3.0)
+        s.fly_for(2.0)
+        s.wait_tracking(time.monotonic_ns())
+        rejoin_s = (t_rejoin - t_restart) / 1e9
+        s.land()
+    print(f"\nagent SIGKILL: zero setpoint after {dt_zero_s * 1e3:.0f} ms (budget "
+          f"{budget_s * 1e3:.0f}), {sensor} hold after {hold_after_s * 1e3:.0f} ms, restart "
+          f"to up {rejoin_s:.2f} s")
+    assert_nothing_lost(mcap, restarted={victim: 1}, agents=s.ids)
+    _held(report_json(mcap, tmp_path / "report"))
+
+
+@pytest.mark.timeout(150)
+def test_sigkill_bridge_guided_timeout_stops_the_vehicle_and_a_restarted_bridge_picks_up(
+        tmp_path: Path) -> None:
+    mcap = tmp_path / "run.mcap"
+    name = f"bridge-{LEADER}"
+    with swarm(tmp_path, recorders={"recorder": mcap}) as s:
+        s.up()
+        s.start_flying()
+        obs = s.obs
+        assert obs is not None
+        s.fly_for(1.0)
+        obs.wait("the leader moving", lambda: speed_mps(obs.last(LEADER, "cmd").vel_mps) > 0.3,
+                 5.0)
+        def timeouts() -> list[dict[str, object]]:
+            return [r for r in trace_records(s.trace, "ev", LEADER_INDEX)
+                    if r.get("ev") == "guided_timeout"]
+
+        n_before = len(timeouts())
+        t_kill = s.kill(name)
+        obs.wait("the bridge's liveliness token gone", lambda: not obs.is_alive(
+            s.specs[name].token or ""), 5.0)
+
+        # 1. Nothing commands the vehicle now; its own GUID_TIMEOUT (3 s simulated) stops it.
+        ev = obs.wait("the vehicle's guided timeout", lambda: timeouts()[n_before:],
+                      3.0 / s.speed + 5.0)
+        t_timeout_sim = ev[-1]["t_sim"]
+        sps = [r for r in trace_records(s.trace, "sp", LEADER_INDEX) if r["t_ns"] < t_kill + 10**9]
+        last_sp_sim = max(r["t_sim"] for r in sps)
+        expired_after_s = t_timeout_sim - last_sp_sim
+        assert 2.9 <= expired_after_s <= 3.3, (last_sp_sim, t_timeout_sim)
+
+        def at_rest() -> bool:
+            st = [r for r in trace_records(s.trace, "state", LEADER_INDEX)
+                  if r.get("t_sim", 0) > t_timeout_sim]
+            return bool(st) and speed_mps(st[-1]["vel_mps"]) < 0.05
+
+        obs.wait("the vehicle at rest after its guided timeout", at_rest, 5.0,
+                 lambda: str(trace_records(s.trace, "state", LEADER_INDEX)[-1:]))
+        # The agent knows nothing of it (it commands on, in track): the others are fine.
+        s.check_running()
+
+        # 2. The same command line again: discovery, GUIDED (already), no take-off (flying),
+        # streaming the agent's commands.
+        t_restart = time.monotonic_ns()
+        s.restart(name)
+        first_sp = obs.wait("setpoints from the new bridge", lambda: [
+            r for r in trace_records(s.trace, "sp", LEADER_INDEX) if r["t_ns"] > t_restart], 10.0)
+        picked_up_s = (first_sp[0]["t_ns"] - t_restart) / 1e9
+        obs.wait("watchdog=ok from the new bridge", lambda: obs.first_since(
+            LEADER, "state", t_restart, lambda st: st.watchdog == "ok" and st.armed), 5.0)
+        obs.wait("the vehicle following its agent again", lambda: obs.first_since(
+            LEADER, "state", t_restart, lambda st: speed_mps(st.local_vel_mps) > 0.1), 10.0)
+        s.check_running([name])
+        assert "Traceback" not in s.log(name), s.log(name)[-2000:]
+        # no second take-off asked of a flying copter (ArduCopter refuses it unless landed)
+        takeoffs = [r for r in trace_records(s.trace, "ev", LEADER_INDEX) if r["ev"] == "takeoff"]
+        assert len(takeoffs) == 1, takeoffs
+        s.fly_for(1.0)
+        s.wait_tracking(time.monotonic_ns())
+        s.land()
+    print(f"\nbridge SIGKILL: guided timeout {expired_after_s:.2f} s (sim) after the last "
+          f"setpoint; restarted bridge streaming after {picked_up_s:.2f} s")
+    assert_nothing_lost(mcap, agents=s.ids)
+    _held(report_json(mcap, tmp_path / "report"))
