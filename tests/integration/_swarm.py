@@ -316,6 +316,7 @@ class Swarm:
     old: list[Child] = field(default_factory=list)
     obs: Observer | None = None
     t_start_ns: int | None = None
+    may_exit: set[str] = field(default_factory=set)  # processes the test expects to fail
 
     def __post_init__(self) -> None:
         from swarm.config import load_scenario
@@ -434,7 +435,7 @@ class Swarm:
             if spec.group != "router":
                 self._start(name)
         for name in list(self.specs):
-            if self.specs[name].group != "router":
+            if self.specs[name].group != "router" and name not in self.may_exit:
                 self.wait_up(name)
         self.wait_airborne()
 
@@ -519,7 +520,7 @@ class Swarm:
             time.sleep(0.1)
 
     def check_running(self, names: Sequence[str] | None = None) -> None:
-        for name in names or list(self.children):
+        for name in names or [n for n in self.children if n not in self.may_exit]:
             child = self.children[name]
             if not child.running():
                 raise child.failure("exited unexpectedly")

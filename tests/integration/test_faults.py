@@ -14,6 +14,7 @@ vehicle landing (see test_agent_restart_races_the_default_failsafe for the numbe
 
 from __future__ import annotations
 
+import signal
 import time
 from pathlib import Path
 
@@ -21,7 +22,11 @@ import pytest
 from _swarm import (
     assert_nothing_lost,
     monitor_snapshot,
+    read_seqs,
+    recover,
     report_json,
+    router_sessions,
+    seq_runs,
     speed_mps,
     start_monitor,
     swarm,
@@ -183,3 +188,116 @@ def test_sigkill_bridge_guided_timeout_stops_the_vehicle_and_a_restarted_bridge_
           f"setpoint; restarted bridge streaming after {picked_up_s:.2f} s")
     assert_nothing_lost(mcap, agents=s.ids)
     _held(report_json(mcap, tmp_path / "report"))
+
+
+@pytest.mark.timeout(150)
+def test_router_restart_every_session_reconnects_and_nothing_crashes(tmp_path: Path) -> None:
+    # swarm up --router's set-up: a router, every process a peer connected to it (peers
+    # also mesh directly through zenoh's gossip, so data keeps flowing while it is down).
+    mcap = tmp_path / "run.mcap"
+    with swarm(tmp_path, recorders={"recorder": mcap}, router=True) as s:
+        s.up()
+        s.start_flying()
+        obs = s.obs
+        assert obs is not None
+        n_sessions = len(s.children) - 1 + 1  # every child but the router, plus the test's
+        obs.wait(f"{n_sessions} sessions on the router", lambda: len(
+            router_sessions(s)) >= n_sessions, 10.0, lambda: str(len(router_sessions(s))))
+        s.fly_for(1.0)
+        s.kill("router")
+        s.fly_for(0.5)  # the swarm flies on without it (direct peer links)
+        t_back = time.monotonic()
+        s.start_router()
+        t_ready = time.monotonic()
+        back = obs.wait("every session back on the new router within 5 s", lambda: len(
+            router_sessions(s, timeout_s=0.5)) >= n_sessions, 5.0,
+            lambda: f"{len(router_sessions(s))} of {n_sessions}")
+        reconnect_s = time.monotonic() - t_ready
+        assert back
+        s.check_running()  # no process crashed
+        for a in s.ids:  # everyone still commanding after the restart
+            assert obs.since(a, "cmd", time.monotonic_ns() - 500_000_000), a
+        s.fly_for(1.0)
+        s.wait_tracking(time.monotonic_ns())
+        s.land()
+        codes = s.stop()
+    print(f"\nrouter restart: router up again in {t_ready - t_back:.2f} s, all {n_sessions} "
+          f"sessions back {reconnect_s:.2f} s after that")
+    assert all(c in (0, -signal.SIGINT) for c in codes.values()), codes
+    assert_nothing_lost(mcap, agents=s.ids)
+    _held(report_json(mcap, tmp_path / "report"))
+
+
+def _mount_tmpfs(where: Path, size: str) -> bool:
+    import subprocess
+
+    where.mkdir(parents=True, exist_ok=True)
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(where)],
+                          capture_output=True, text=True, check=False)
+    return done.returncode == 0
+
+
+@pytest.mark.timeout(150)
+def test_recorder_killed_and_recorder_disk_full_the_swarm_flies_on(tmp_path: Path) -> None:
+    import subprocess
+
+    full_dir = tmp_path / "small"
+    mounted = _mount_tmpfs(full_dir, "512k")
+    if not mounted:
+        pytest.skip("cannot mount a tmpfs here (not root / not permitted): no disk-full case")
+    try:
+        main, killed = tmp_path / "main.mcap", tmp_path / "killed.mcap"
+        full = full_dir / "full.mcap"
+        with swarm(tmp_path, recorders={"recorder": main, "rec-killed": killed,
+                                        "rec-full": full}) as s:
+            s.may_exit.add("rec-full")
+            s.up()
+            s.start_flying()
+            obs = s.obs
+            assert obs is not None
+            s.fly_for(1.0)
+            s.kill("rec-killed")
+            # The small disk fills: that recorder says so and exits 1, the others go on.
+            rec_full = s.children["rec-full"]
+            obs.wait("the recorder on the full disk giving up", lambda: not rec_full.running(),
+                     40.0)
+            assert rec_full.returncode == 1, rec_full.tail()
+            text = rec_full.log_text()
+            assert "failed" in text and "swarm log recover" in text, text[-2000:]
+            assert "Traceback" not in text, text[-2000:]
+            del s.children["rec-full"]
+            s.old.append(rec_full)
+            # The swarm flies on: everyone commanding, every bridge streaming, links held.
+            t_after = time.monotonic_ns()
+            s.fly_for(1.5)
+            for a in s.ids:
+                cmds = obs.since(a, "cmd", t_after)
+                assert len(cmds) > 20 and all(c.mode == "track" for c in cmds), a
+                assert obs.last(a, "state").watchdog == "ok", a
+            s.wait_tracking(time.monotonic_ns())
+            s.land()
+        # What each failed recorder wrote is kept by recovery: a gapless prefix of what the
+        # reference recorder got on every reliable key.
+        ref = read_seqs(main)
+        kept: dict[str, int] = {}
+        for name, path in (("killed", killed), ("full", full)):
+            fixed = tmp_path / f"{name}.recovered.mcap"
+            out = recover(path, fixed)
+            got = read_seqs(fixed)
+            kept[name] = sum(len(v) for v in got.values())
+            assert kept[name] > 0, out
+            for key, seqs in got.items():
+                if key.rsplit("/", 1)[-1] not in ("uwb", "pose", "cmd"):
+                    continue
+                r = seq_runs(seqs)
+                assert r.gaps == 0 and r.duplicates == 0 and len(r.runs) == 1, (name, key, r)
+                i = ref[key].index(seqs[0])
+                assert ref[key][i:i + len(seqs)] == seqs, (name, key)
+        # killed after >= 1 s of flight: it kept at least that much (chunks of <= 0.5 s)
+        assert kept["killed"] > 0
+        assert_nothing_lost(main, agents=s.ids)
+        _held(report_json(main, tmp_path / "report"))
+        print(f"\nrecorders: SIGKILLed one kept {kept['killed']} messages, the full-disk one "
+              f"{kept['full']}; the swarm flew on")
+    finally:
+        subprocess.run(["umount", "-l", str(full_dir)], check=False, capture_output=True)
