@@ -6,10 +6,17 @@ every link held.
 
 Times are wall seconds at ``--speed 2`` (the launcher's scaling: stale 0.25 s, bridge cmd
 timeout 0.25 s, setpoints at 40 Hz). The bridges' LAND failsafe (``--failsafe-timeout``)
-is set to 8 s wall in the tests that restart a process, so that the restart (a Python
-process with numpy and zenoh: ~1-3 s on two loaded cores) comes back before the vehicle
-lands; with the launcher's default at this speed (1 s) a restarted agent finds its
-vehicle landing (see test_agent_restart_races_the_default_failsafe for the numbers).
+is set to 8 s wall in the agent test, so that the restart (a Python process with numpy and
+zenoh: 0.3-1.5 s here on two loaded cores, plus the monitor check) comes back before the
+vehicle lands; with the launcher's default at this speed (cmd timeout + failsafe = 1.25 s
+wall) a restarted agent would find its vehicle landing.
+
+Rejoin after an agent's SIGKILL: the ground holds everyone once the sensing agent has gone
+to HOLD (the leader would otherwise fly on and pull on the dead agent's links), then
+restarts the agent, sends it ``start`` and everyone ``resume``. The victim is a follower:
+a restarted *leader* restarts its reference at t = 0 (the cosine profile's 1 m/s peak)
+from a formation that the HOLD froze mid-manoeuvre, which broke uav3->uav4 and uav2->uav3
+in trials here (margins -0.36 m and -1.6 m): a daemon limitation, reported, not tested.
 """
 
 from __future__ import annotations
@@ -291,8 +298,11 @@ def test_recorder_killed_and_recorder_disk_full_the_swarm_flies_on(tmp_path: Pat
                     continue
                 r = seq_runs(seqs)
                 assert r.gaps == 0 and r.duplicates == 0 and len(r.runs) == 1, (name, key, r)
-                i = ref[key].index(seqs[0])
-                assert ref[key][i:i + len(seqs)] == seqs, (name, key)
+                # (the reference may have subscribed a moment later: compare the overlap)
+                tail = [q for q in seqs if q >= ref[key][0]]
+                if tail:
+                    i = ref[key].index(tail[0])
+                    assert ref[key][i:i + len(tail)] == tail, (name, key)
         # killed after >= 1 s of flight: it kept at least that much (chunks of <= 0.5 s)
         assert kept["killed"] > 0
         assert_nothing_lost(main, agents=s.ids)
