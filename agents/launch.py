@@ -67,6 +67,8 @@ BRIDGE_RATE_HZ: Final[float] = 20.0
 BRIDGE_RATE_MAX_HZ: Final[float] = 50.0
 #: How long children get to exit after SIGINT before SIGKILL, s.
 STOP_TIMEOUT_S: Final[float] = 8.0
+RECORDER_STOP_TIMEOUT_S: Final[float] = 30.0
+MCAP_MAGIC: Final[bytes] = b"\x89MCAP0\r\n"
 
 
 class LaunchError(RuntimeError):
@@ -264,7 +266,7 @@ class Launch:
             if not link.inside_sector and name not in self.stats.broken:
                 self.stats.broken[name] = (t_mono - start) * self.cfg.speed
 
-    def send(self, action: str) -> None:
+    def send(self, action: str, *, repeat: bool = False) -> None:
         from swarm.messages import Control
 
         if self.ctl is None:
@@ -272,7 +274,8 @@ class Launch:
         self.ctl.put(Control(issuer=ISSUER, t_ns=time.time_ns(), seq=self.seq, action=action,
                              target="*"))
         self.seq += 1
-        self.say(f"sent [bold]{action}[/] to all")
+        if not repeat:
+            self.say(f"sent [bold]{action}[/] to all")
 
     def say(self, text: str) -> None:
         self.console.print(f"[dim]{time.strftime('%H:%M:%S')}[/] {text}")
@@ -427,7 +430,7 @@ class Launch:
             # a one-shot put can be lost on a fresh zenoh route: repeat until it shows
             if time.monotonic() >= resend:
                 resend = time.monotonic() + CONTROL_RESEND_S
-                self.send("land")
+                self.send("land", repeat=True)
             if time.monotonic() > deadline or self.interrupts >= 2:
                 self.failures.append(f"not landed within {timeout_s:.0f} s: {', '.join(flying)}")
                 return False
@@ -461,7 +464,7 @@ class Launch:
                         start_resend = 0.0
                     else:
                         start_resend = now + CONTROL_RESEND_S
-                        self.send("start")
+                        self.send("start", repeat=True)
                 text = self._progress_text(now)
                 progress.update(task, completed=min(wall_s, now - self.stats.started_mono_s),
                                 description=text)
@@ -480,6 +483,24 @@ class Launch:
                 f"{f' ({broken} broke)' if broken else ''}  min margin {_fmt_m(low)}")
 
     # ---- report --------------------------------------------------------------------
+    def _recover_if_unfinished(self) -> None:
+        """A recorder that had to be killed leaves no footer: keep the flight record anyway.
+
+        The recovered file replaces the unfinished one (which is kept beside it), and the
+        recorder's failure stays in the failures, so the exit code still says so.
+        """
+        from logs.recorder import recover
+
+        with open(self.mcap_path, "rb") as f:
+            f.seek(max(0, self.mcap_path.stat().st_size - len(MCAP_MAGIC)))
+            if f.read() == MCAP_MAGIC:  # a finished file ends with the footer's magic
+                return
+        broken = self.mcap_path.with_suffix(".unfinished.mcap")
+        self.mcap_path.replace(broken)
+        result = recover(broken, self.mcap_path)
+        self.say(f"recording did not finish cleanly: recovered {result.messages} messages "
+                 f"into {self.mcap_path} (original kept as {broken.name})")
+
     def report(self) -> dict[str, Any]:
         """The verdict: from the MCAP through ``swarm report`` (or the launcher's own
         observations with --no-record)."""
@@ -492,6 +513,7 @@ class Launch:
             }
         if not self.mcap_path.is_file():
             raise LaunchError(f"the recorder left no MCAP at {self.mcap_path}")
+        self._recover_if_unfinished()
         log_path = self.logs_dir / "report.log"
         argv = swarm_argv("report", str(self.mcap_path), "--out", str(self.report_dir), "--json")
         with open(log_path, "wb") as log:
@@ -624,7 +646,10 @@ class Launch:
         order = (("agent", "bridge", "vehicles"), ("recorder",), ("router",))
         for groups in order:
             children = [p.child for p in self.procs if p.group in groups]
-            codes = stop_all(children, timeout_s=STOP_TIMEOUT_S)
+            # the recorder only drains and writes its summary, but on a loaded machine
+            # that can take a while: give it longer before SIGKILL
+            timeout_s = RECORDER_STOP_TIMEOUT_S if groups == ("recorder",) else STOP_TIMEOUT_S
+            codes = stop_all(children, timeout_s=timeout_s)
             for name, rc in codes.items():
                 if any(f.startswith(f"{name} ") for f in self.failures):
                     continue  # already reported (e.g. it died during start-up)
