@@ -190,7 +190,7 @@ def edge_margins(fd: FlightData) -> list[EdgeMargins]:
         a, b = fd.ids[i], fd.ids[j]
         pa, pb = fd.poses[a], fd.poses[b]
         g = geoms[i][int(sectors[e])]
-        name = f"{a}->{b}"
+        name = f"{a}>{b}"
         if len(pa.t_ns) == 0 or len(pb.t_ns) == 0:
             out.append(EdgeMargins(name, np.zeros(0, np.int64), np.zeros((0, 4)), g.vp.radii_m))
             continue

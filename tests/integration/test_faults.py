@@ -51,7 +51,7 @@ def _held(verdict: dict[str, object]) -> None:
     assert verdict["links_held"] is True, verdict
     links = verdict["links"]
     assert isinstance(links, dict), verdict
-    assert set(links) == {"uav1->uav2", "uav2->uav3", "uav3->uav4"}, links
+    assert set(links) == {"uav1>uav2", "uav2>uav3", "uav3>uav4"}, links
     assert all(v["held"] for v in links.values()), links  # type: ignore[index]
 
 
