@@ -68,7 +68,8 @@ Rules the core implements (documented here once; tests in tests/unit/test_daemon
   ``yaw_mismatch`` when it differs from the scenario's by more than
   ``safety.yaw_tolerance_rad``.
 - **Bad input never kills the daemon.** The bus drops and counts payloads that fail
-  validation; the core adds its own semantic drops; an exception while handling one
+  validation (neighbour poses arrive raw and the worker decodes them, counting the same
+  way); the core adds its own semantic drops; an exception while handling one
   event is logged (at most once a second) and counted on that event's key.
   ``AgentStatus.invalid`` is the sum per key.
 - **Shutdown** (SIGINT/SIGTERM): a final zero ``cmd`` (reason ``shutdown``) and status,
@@ -91,14 +92,26 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from swarm import keys
-from swarm.messages import AgentStatus, Control, LinkStatus, Pose, Uwb, VehicleState, VelocityCmd
+from swarm.messages import (
+    AgentStatus,
+    Control,
+    LinkStatus,
+    MessageError,
+    Pose,
+    Uwb,
+    VehicleState,
+    VelocityCmd,
+    decode,
+)
 
 __all__ = [
     "AgentCore",
+    "CollisionGate",
     "CoreConfig",
     "StepOutput",
     "build_controller",
     "core_config",
+    "gate_for",
     "main",
     "run_agent",
 ]
@@ -627,9 +640,96 @@ def core_config(
     )
 
 
+class CollisionGate:
+    """Which collision candidates' ``pose`` the agent needs now; pure (times passed in).
+
+    The collision term is exactly zero for a candidate at d >= R_c, so leaving out the
+    pose of one that cannot get within R_c changes no command (the controller skips
+    those; replay rebuilds each step from ``nbr_seq``). The coarse positions that decide
+    it come from the candidates' ``VehicleState.scenario_pos_m`` (their bridges publish
+    it at 10 Hz, 5x fewer samples than the 50 Hz poses). A candidate is *far* when its
+    latest state is at most ``max_age_ns`` old and, on it, the distance to this agent's
+    own latest raw position exceeds ``enter_m``; it stays far until that distance falls
+    to ``enter_m`` or below (then it is needed again at once), and once near it becomes
+    far again only beyond ``leave_m`` (hysteresis, fewer re-subscriptions). Without a fresh state or
+    a position (none yet, too old, ``scenario_pos_m`` None) a candidate is needed: the
+    gate only ever removes candidates it knows to be far.
+
+    :func:`gate_for` sizes ``enter_m`` so that a candidate seen just outside it on a state
+    ``max_age_ns`` old cannot reach R_c before its first pose arrives after subscribing.
+    """
+
+    def __init__(self, candidates: Sequence[str], *, enter_m: float, leave_m: float,
+                 max_age_ns: int) -> None:
+        if not (0 < enter_m <= leave_m) or max_age_ns <= 0:
+            raise ValueError(f"CollisionGate: need 0 < enter_m <= leave_m and max_age_ns > 0, "
+                             f"got {enter_m}, {leave_m}, {max_age_ns}")
+        self.candidates = tuple(candidates)
+        self.enter_m = float(enter_m)
+        self.leave_m = float(leave_m)
+        self.max_age_ns = int(max_age_ns)
+        self._pos: dict[str, tuple[float, float, int]] = {}
+        self._far: set[str] = set()
+        self._near: set[str] = set()  # judged within enter_m, until beyond leave_m
+        self._own: tuple[float, float] | None = None
+
+    def on_own(self, pos_m: Sequence[float]) -> None:
+        """This agent's latest raw position (x, y ENU m)."""
+        self._own = (float(pos_m[0]), float(pos_m[1]))
+
+    def on_state(self, agent: str, pos_m: Sequence[float] | None, mono_ns: int) -> None:
+        """A candidate's ``VehicleState`` arrived at ``mono_ns`` (its scenario_pos_m)."""
+        if agent not in self.candidates:
+            return
+        if pos_m is None or not (math.isfinite(pos_m[0]) and math.isfinite(pos_m[1])):
+            self._pos.pop(agent, None)
+            return
+        self._pos[agent] = (float(pos_m[0]), float(pos_m[1]), int(mono_ns))
+
+    def needed(self, mono_ns: int) -> frozenset[str]:
+        """The candidates whose pose is needed at ``mono_ns`` (updates the far set)."""
+        own = self._own
+        for j in self.candidates:
+            p = self._pos.get(j)
+            if own is None or p is None or mono_ns - p[2] > self.max_age_ns:
+                self._far.discard(j)  # unknown: needed, and judged afresh on new data
+                self._near.discard(j)
+                continue
+            d = math.hypot(p[0] - own[0], p[1] - own[1])
+            if d <= self.enter_m:
+                self._far.discard(j)
+                self._near.add(j)
+            elif j not in self._near or d > self.leave_m:
+                self._near.discard(j)
+                self._far.add(j)
+        return frozenset(j for j in self.candidates if j not in self._far)
+
+
+def gate_for(scenario: Any, candidates: Sequence[str], stale_s: float) -> CollisionGate:
+    """The :class:`CollisionGate` of ``scenario`` for the given candidates.
+
+    States count for gating while at most ``0.6 * stale_s`` old (wall s: the launcher
+    scales ``stale_s`` by 1/speed). Within that time plus 0.1 s to subscribe and get a
+    first pose, two agents close in by at most 2·v·t with v = the larger of the
+    followers' and the leader's speed limits plus 1 m/s (wind, overshoot), scaled to wall
+    time through the same factor as stale_s; 1 m more covers the UWB/GPS difference and
+    the state's own age. enter = R_c + that; leave = enter + 1 m.
+    """
+    lim = scenario.limits
+    v_mps = max(lim.v_max_mps, lim.leader_v_max_mps or 0.0) + 1.0
+    # wall -> simulated time factor (never below 1: a longer --stale must not shrink it)
+    speed = max(1.0, scenario.safety.stale_s / stale_s)
+    age_s = 0.6 * stale_s
+    enter = scenario.collision.r_c_m + 2.0 * v_mps * speed * (age_s + 0.1) + 1.0
+    return CollisionGate(candidates, enter_m=enter, leave_m=enter + 1.0,
+                         max_age_ns=round(age_s * 1e9))
+
+
 # --------------------------------------------------------------------- the zenoh shell
 
 _STOP = object()
+#: How often the worker re-decides which candidates' poses it subscribes, ns.
+GATE_PERIOD_NS = 50_000_000
 
 
 class _RateLimitedLog:
@@ -691,8 +791,21 @@ def run_agent(
 
         return cb
 
-    def enqueue_pose(key: str, msg: Any) -> None:
-        poses.put((key, msg, mono()))
+    # Neighbour poses come raw and the worker decodes them (in arrival order, invalid ones
+    # counted on their key): the zenoh callback thread only timestamps and hands over.
+    pose_keys = frozenset(keys.agent_key(sw, j, "pose") for j in cfg.subscribed_ids)
+    # Collision candidates that are not out-neighbours or attraction targets are gated
+    # by distance (CollisionGate): with 16 UAVs in a grid most of them are far, and their
+    # 50 Hz poses were 15 of every 16 samples an agent received.
+    gated_ids = [j for j in cfg.collision_ids
+                 if j not in cfg.out_targets and j not in cfg.attraction_ids]
+    gate = gate_for(scenario, gated_ids, cfg.stale_s) if gated_ids else None
+    gate_q: queue.SimpleQueue[Any] = queue.SimpleQueue()
+    next_gate = [0]
+
+    def enqueue_pose(key: str, payload: bytes) -> None:
+        if key in pose_keys:
+            poses.put((key, payload, mono()))
 
     def apply_poses(upto_ns: int) -> None:
         while True:
@@ -701,7 +814,13 @@ def run_agent(
             except queue.Empty:
                 break
         while pending and pending[0][2] <= upto_ns:
-            key, msg, arrival_ns = pending.popleft()
+            key, payload, arrival_ns = pending.popleft()
+            try:
+                msg = decode(Pose, payload)
+            except MessageError as exc:  # counted on its key, as the bus counts the others
+                core.count_invalid(key)
+                errors.warning(key, "%s: invalid pose dropped: %s", key, exc)
+                continue
             try:
                 core.on_pose(key, msg, arrival_ns)
             except Exception as exc:
@@ -717,14 +836,46 @@ def run_agent(
             keys.agent_key(sw, agent_id, "pose"), reliable=True, express=True
         )
         pub_status = bus.publisher(keys.agent_key(sw, agent_id, "status"), reliable=False)
-        subs = [
-            bus.subscribe(keys.agent_key(sw, agent_id, "state"), VehicleState, enqueue("state")),
-            bus.subscribe(keys.ctl_key(sw), Control, enqueue("ctl")),
-        ]
+        own_state_key = keys.agent_key(sw, agent_id, "state")
+        on_own_state = enqueue("state")
+        subs = [bus.subscribe(keys.ctl_key(sw), Control, enqueue("ctl"))]
+        if gate is None:
+            subs.append(bus.subscribe(own_state_key, VehicleState, on_own_state))
+        else:
+            state_agents = {keys.agent_key(sw, j, "state"): j for j in gate.candidates}
+
+            def on_any_state(key: str, msg: VehicleState) -> None:
+                if key == own_state_key:
+                    on_own_state(key, msg)
+                elif key in state_agents:  # gating data only: no wake-up
+                    gate_q.put((state_agents[key], msg.scenario_pos_m, mono()))
+
+            subs.append(bus.subscribe(keys.kind_glob(sw, "state"), VehicleState, on_any_state))
         if position_source == "uwb":
             subs.append(bus.subscribe(keys.agent_key(sw, agent_id, "uwb"), Uwb, enqueue("uwb")))
-        for j in cfg.subscribed_ids:
-            subs.append(bus.subscribe(keys.agent_key(sw, j, "pose"), Pose, enqueue_pose))
+        # poses of the out-neighbours (and attraction targets) always; of the collision
+        # candidates while the gate says they may come within R_c
+        fixed = [j for j in cfg.subscribed_ids if gate is None or j not in gate.candidates]
+        for j in fixed:
+            subs.append(bus.subscribe_raw(keys.agent_key(sw, j, "pose"), enqueue_pose))
+        gated: dict[str, Any] = {}
+
+        def regate(now_ns: int) -> None:
+            assert gate is not None
+            while True:
+                try:
+                    j, pos_m, t_ns = gate_q.get_nowait()
+                except queue.Empty:
+                    break
+                gate.on_state(j, pos_m, t_ns)
+            needed = gate.needed(now_ns)
+            for j in needed - gated.keys():
+                gated[j] = bus.subscribe_raw(keys.agent_key(sw, j, "pose"), enqueue_pose)
+            for j in gated.keys() - needed:
+                _undeclare(gated.pop(j))
+
+        if gate is not None:
+            regate(mono())
         token = bus.liveliness_token(keys.alive_key(sw, agent_id))
 
         def publish_status() -> None:
@@ -744,6 +895,12 @@ def run_agent(
                 if item is not None:
                     kind, key, msg, arrival_ns = item
                     apply_poses(arrival_ns)
+                    if gate is not None:
+                        if kind == "uwb" and position_source == "uwb":
+                            gate.on_own(msg.pos_m)
+                        elif kind == "state" and position_source == "mavlink" and (
+                                msg.scenario_pos_m is not None):
+                            gate.on_own(msg.scenario_pos_m)
                     try:
                         out = core.handle(kind, key, msg, arrival_ns, time.time_ns())
                         if out is not None:
@@ -754,6 +911,12 @@ def run_agent(
                         errors.warning(key, "%s: dropped an event that failed: %r", key, exc)
                 now = mono()
                 apply_poses(now)
+                if gate is not None and now >= next_gate[0]:
+                    next_gate[0] = now + GATE_PERIOD_NS
+                    try:
+                        regate(now)
+                    except Exception as exc:
+                        errors.warning("gate", "collision gate update failed: %r", exc)
                 try:
                     cmd = core.tick(now, time.time_ns())
                     if cmd is not None:
@@ -782,7 +945,7 @@ def run_agent(
         finally:
             q.put(_STOP)
             thread.join(timeout=1.5)
-            for sub in subs:
+            for sub in [*subs, *gated.values()]:
                 _undeclare(sub)
             _undeclare(token)
     return 0
