@@ -66,6 +66,9 @@ CONTROL_RESEND_S: Final[float] = 1.0
 BRIDGE_CMD_TIMEOUT_S: Final[float] = 0.5
 BRIDGE_FAILSAFE_TIMEOUT_S: Final[float] = 2.0
 BRIDGE_RATE_HZ: Final[float] = 20.0
+#: From ROUTER_MIN_UAVS on, the setpoint rate at speed 1 (the issue's floor): every
+#: setpoint is a datagram the vehicles process parses in Python.
+BRIDGE_RATE_LARGE_HZ: Final[float] = 10.0
 BRIDGE_RATE_MAX_HZ: Final[float] = 50.0
 #: From this many UAVs on, ``swarm up`` puts a router in the middle by default (a star of
 #: zenoh clients instead of a mesh of peers; see ``Launch._bus_args``).
@@ -333,11 +336,13 @@ class Launch:
         # scale them to keep their meaning in simulated time (x speed faster data).
         x = self.cfg.speed
         agent_speed = ["--stale", repr(self.scenario.safety.stale_s / x)] if x != 1.0 else []
+        rate_hz = BRIDGE_RATE_LARGE_HZ if len(self.ids) >= ROUTER_MIN_UAVS else BRIDGE_RATE_HZ
         bridge_speed = [
             "--cmd-timeout", repr(BRIDGE_CMD_TIMEOUT_S / x),
             "--failsafe-timeout", repr(BRIDGE_FAILSAFE_TIMEOUT_S / x),
-            "--rate", repr(min(BRIDGE_RATE_MAX_HZ, BRIDGE_RATE_HZ * x)),
         ] if x != 1.0 else []
+        if x != 1.0 or rate_hz != BRIDGE_RATE_HZ:
+            bridge_speed += ["--rate", repr(min(BRIDGE_RATE_MAX_HZ, rate_hz * x))]
         for agent in self.ids:
             self._add(f"agent-{agent}", "agent",
                       swarm_argv("agent", "--id", agent, "--scenario", sc,
@@ -464,11 +469,16 @@ class Launch:
         with Progress(*columns, console=self.console, transient=False,
                       disable=not interactive) as progress:
             task = progress.add_task("", total=wall_s)
+            next_check = 0.0
             while True:
                 now = time.monotonic()
                 if now >= end or self.interrupted.is_set():
                     break
-                self.pump(min(0.25, end - now))
+                self.pump(min(0.25, end - now, max(0.0, next_check - now)))
+                now = time.monotonic()
+                if now < next_check:
+                    continue  # events come in all the time: the rest at 10 Hz, not per event
+                next_check = now + 0.1
                 self.check_children()
                 if start_resend and now >= start_resend:
                     # repeated until every agent's status shows it left idle: a one-shot
