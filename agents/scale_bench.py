@@ -12,7 +12,9 @@ on it (one agent and one bridge process per UAV, simulated vehicles, recorder) a
   ``/proc/<pid>/stat`` of the launcher's children: % of one core per process (mean over
   the processes of that type) and the type's total, plus the machine's load.
 
-A size passes when every link held and the pipeline latency p99 <= 10 ms.
+A size passes when every link held and the pipeline latency p99 over the flight (from
+``start`` to ``land``; the whole run's figure, start-up included, is printed beside it)
+is <= 10 ms.
 """
 
 from __future__ import annotations
@@ -108,7 +110,43 @@ class CpuSampler:
         }
 
 
-def run_one(n: int, duration_s: float, out_root: Path) -> dict[str, Any]:
+def flight_latency_ms(mcap_path: Path) -> dict[str, float] | None:
+    """Pipeline latency (the report's definition, recorder clock) over the flight only:
+    commands whose UWB sample the recorder saw between the first ``start`` and the first
+    ``land`` Control (start-up, with 34 processes importing at once, and landing are out).
+    """
+    import numpy as np
+
+    from logs._mcapio import open_recording
+    from logs.report import load_flight
+    from swarm import keys, messages
+
+    with open_recording(str(mcap_path)) as rec:
+        fd = load_flight(rec)
+        ctl_key = keys.ctl_key(fd.scenario.swarm)
+        ctl = [cid for cid, ch in rec.channels.items() if ch.topic == ctl_key]
+        times: dict[str, int] = {}
+        for _cid, _seq, log_ns, _pub, data in rec.messages(channel_ids=ctl):
+            action = messages.decode(messages.Control, data).action
+            times.setdefault(action, log_ns)
+    lo, hi = times.get("start"), times.get("land")
+    if lo is None or hi is None:
+        return None
+    vals = []
+    for agent, meta in fd.cmd_meta.items():
+        seen = fd.uwb_log.get(agent, {})
+        for log_ns, _mode, _reason, _t_ns, src in meta:
+            if src and src in seen and lo <= seen[src] <= hi:
+                vals.append((log_ns - seen[src]) / 1e6)
+    if not vals:
+        return None
+    arr = np.asarray(vals)
+    return {"p50": float(np.percentile(arr, 50)), "p99": float(np.percentile(arr, 99)),
+            "max": float(arr.max()), "n": int(arr.size)}
+
+
+def run_one(n: int, duration_s: float, out_root: Path,
+            up_args: Sequence[str] = ()) -> dict[str, Any]:
     out_root.mkdir(parents=True, exist_ok=True)
     scenario = out_root / f"swarm{n}.toml"
     subprocess.run([sys.executable, "-m", "swarm.cli", "scenario", "new", "--agents", str(n),
@@ -117,7 +155,8 @@ def run_one(n: int, duration_s: float, out_root: Path) -> dict[str, Any]:
     run_dir = out_root / f"run{n}"
     t0 = time.monotonic()
     proc = subprocess.Popen([sys.executable, "-m", "swarm.cli", "up", str(scenario),
-                             "--duration", str(duration_s), "--out", str(run_dir), "--json"],
+                             "--duration", str(duration_s), "--out", str(run_dir), "--json",
+                             *up_args],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
     sampler = CpuSampler(proc.pid)
@@ -165,7 +204,9 @@ def run_one(n: int, duration_s: float, out_root: Path) -> dict[str, Any]:
     result["lost"] = sum(v.get("lost", 0) for k, v in loss.items() if not k.endswith("/status"))
     result["received"] = sum(v.get("received", 0) for v in loss.values())
     result["latency_ms"] = verdict.get("latency_ms") or {}
-    p99 = (result["latency_ms"].get("pipeline") or {}).get("p99")
+    mcap_path = run_dir / "run.mcap"
+    result["flight_latency_ms"] = flight_latency_ms(mcap_path) if mcap_path.is_file() else None
+    p99 = (result["flight_latency_ms"] or {}).get("p99")
     result["pass"] = bool(result["links_held"] and p99 is not None and p99 <= P99_LIMIT_MS)
     return result
 
@@ -173,13 +214,15 @@ def run_one(n: int, duration_s: float, out_root: Path) -> dict[str, Any]:
 def _line(r: dict[str, Any]) -> str:
     nan = float("nan")
     pipe = (r.get("latency_ms") or {}).get("pipeline") or {}
+    fl = r.get("flight_latency_ms") or {}
     roles = (r.get("cpu") or {}).get("roles") or {}
     cpu = "  ".join(f"{k} {v['mean_pct']:.0f}%x{v['n']}" for k, v in roles.items())
     ev = r.get("events") or {}
     return (f"N={r['agents']:3d} pass={r.get('pass')} exit={r['exit_code']} "
             f"links_held={r.get('links_held')} min_margin={r.get('min_margin_m')} "
-            f"pipeline p50/p99/max={pipe.get('p50', nan):.2f}/{pipe.get('p99', nan):.2f}/"
-            f"{pipe.get('max', nan):.1f} ms  hold/stale={ev.get('hold')}/{ev.get('stale')}  "
+            f"flight p50/p99/max={fl.get('p50', nan):.2f}/{fl.get('p99', nan):.2f}/"
+            f"{fl.get('max', nan):.1f} ms (whole run p99 {pipe.get('p99', nan):.1f})  "
+            f"hold/stale={ev.get('hold')}/{ev.get('stale')}  "
             f"cpu[{cpu}] total {(r.get('cpu') or {}).get('total_pct', nan):.0f}%  "
             f"load {(r.get('cpu') or {}).get('load1', nan):.1f}  wall {r['wall_s']:.0f} s")
 
@@ -189,10 +232,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--agents", default="8,16", help="comma-separated swarm sizes")
     p.add_argument("--duration", type=float, default=60.0, help="scenario seconds flown")
     p.add_argument("--out", default="runs/scale", help="where scenarios and runs go")
+    p.add_argument("--up-arg", action="append", default=[], metavar="ARG",
+                   help="extra argument for swarm up (repeatable), e.g. --up-arg=--router")
     ns = p.parse_args(argv)
     sizes = [int(x) for x in ns.agents.split(",") if x.strip()]
     for n in sizes:
-        r = run_one(n, ns.duration, Path(ns.out))
+        r = run_one(n, ns.duration, Path(ns.out), ns.up_arg)
         print(_line(r), flush=True)
         print(json.dumps(r), flush=True)
     return 0
