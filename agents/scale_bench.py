@@ -1,7 +1,8 @@
 """Scale benchmark for ``swarm up`` (run by hand, not in CI; it prints figures).
 
-``python -m agents.scale_bench --agents 8,16,24 [--duration 60] [--out DIR]`` writes a
-scenario for each N with ``swarm scenario new --agents N --layout grid``, runs ``swarm up``
+``python -m agents.scale_bench --agents 8,16,24 [--duration 60] [--layout grid|line]
+[--out DIR]`` writes a scenario for each N with ``swarm scenario new --agents N --layout
+L``, runs ``swarm up``
 on it (one agent and one bridge process per UAV, simulated vehicles, recorder) and prints:
 
 - links held and the smallest margin (the report's verdict, computed from the MCAP);
@@ -145,14 +146,15 @@ def flight_latency_ms(mcap_path: Path) -> dict[str, float] | None:
             "max": float(arr.max()), "n": int(arr.size)}
 
 
-def run_one(n: int, duration_s: float, out_root: Path,
-            up_args: Sequence[str] = ()) -> dict[str, Any]:
+def run_one(n: int, duration_s: float, out_root: Path, up_args: Sequence[str] = (), *,
+            layout: str = "grid", spacing_m: float | None = None) -> dict[str, Any]:
     out_root.mkdir(parents=True, exist_ok=True)
-    scenario = out_root / f"swarm{n}.toml"
+    scenario = out_root / f"swarm{n}-{layout}.toml"
+    spacing = ["--spacing", repr(spacing_m)] if spacing_m is not None else []
     subprocess.run([sys.executable, "-m", "swarm.cli", "scenario", "new", "--agents", str(n),
-                    "--layout", "grid", "--out", str(scenario)],
+                    "--layout", layout, *spacing, "--out", str(scenario)],
                    check=True, capture_output=True, timeout=120)
-    run_dir = out_root / f"run{n}"
+    run_dir = out_root / f"run{n}-{layout}"
     t0 = time.monotonic()
     proc = subprocess.Popen([sys.executable, "-m", "swarm.cli", "up", str(scenario),
                              "--duration", str(duration_s), "--out", str(run_dir), "--json",
@@ -187,8 +189,8 @@ def run_one(n: int, duration_s: float, out_root: Path,
     reader.join(5)
     stdout = "".join(out_lines)
     wall_s = time.monotonic() - t0
-    result: dict[str, Any] = {"agents": n, "exit_code": proc.returncode, "wall_s": wall_s,
-                              "cpu": sampler.result}
+    result: dict[str, Any] = {"agents": n, "layout": layout, "exit_code": proc.returncode,
+                              "wall_s": wall_s, "cpu": sampler.result}
     try:
         last = json.loads(stdout.strip().splitlines()[-1])
     except (IndexError, ValueError):
@@ -218,7 +220,7 @@ def _line(r: dict[str, Any]) -> str:
     roles = (r.get("cpu") or {}).get("roles") or {}
     cpu = "  ".join(f"{k} {v['mean_pct']:.0f}%x{v['n']}" for k, v in roles.items())
     ev = r.get("events") or {}
-    return (f"N={r['agents']:3d} pass={r.get('pass')} exit={r['exit_code']} "
+    return (f"N={r['agents']:3d} {r['layout']} pass={r.get('pass')} exit={r['exit_code']} "
             f"links_held={r.get('links_held')} min_margin={r.get('min_margin_m')} "
             f"flight p50/p99/max={fl.get('p50', nan):.2f}/{fl.get('p99', nan):.2f}/"
             f"{fl.get('max', nan):.1f} ms (whole run p99 {pipe.get('p99', nan):.1f})  "
@@ -232,12 +234,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--agents", default="8,16", help="comma-separated swarm sizes")
     p.add_argument("--duration", type=float, default=60.0, help="scenario seconds flown")
     p.add_argument("--out", default="runs/scale", help="where scenarios and runs go")
+    p.add_argument("--layout", choices=("grid", "line"), default="grid",
+                   help="swarm scenario new --layout (default grid)")
+    p.add_argument("--spacing", type=float, default=None, help="swarm scenario new --spacing, m")
     p.add_argument("--up-arg", action="append", default=[], metavar="ARG",
                    help="extra argument for swarm up (repeatable), e.g. --up-arg=--router")
     ns = p.parse_args(argv)
     sizes = [int(x) for x in ns.agents.split(",") if x.strip()]
     for n in sizes:
-        r = run_one(n, ns.duration, Path(ns.out), ns.up_arg)
+        r = run_one(n, ns.duration, Path(ns.out), ns.up_arg, layout=ns.layout,
+                    spacing_m=ns.spacing)
         print(_line(r), flush=True)
         print(json.dumps(r), flush=True)
     return 0
