@@ -161,6 +161,10 @@ class BridgeConfig:
     failsafe_action: str = "land"
     state_hz: float = 10.0
     telemetry_hz: float = 10.0
+    #: SYS_STATUS (battery) and the EKF report change slowly: at most this rate (SITL's
+    #: SR0_EXT_STAT default is 2 Hz too); at 16 UAVs that is 256 fewer datagrams/s to
+    #: pack in the simulated vehicles and to parse here.
+    slow_telemetry_hz: float = 2.0
     heartbeat_timeout_s: float = 30.0
     ekf_timeout_s: float = 120.0
     ack_timeout_s: float = 1.0
@@ -179,7 +183,8 @@ class BridgeConfig:
             raise ValueError(
                 f"failsafe-action: expected 'loiter' or 'land', got {self.failsafe_action!r}"
             )
-        for name in ("cmd_timeout_s", "failsafe_timeout_s", "ack_timeout_s"):
+        for name in ("cmd_timeout_s", "failsafe_timeout_s", "ack_timeout_s", "telemetry_hz",
+                     "slow_telemetry_hz"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: must be > 0, got {getattr(self, name)}")
         if self.takeoff_alt_m is not None and not (self.takeoff_alt_m > 0):
@@ -479,11 +484,14 @@ class MavlinkBridge:
                     + (f" ({self._detail()})" if self._detail() else "")
                 )
             yield
-        interval_us = 1e6 / cfg.telemetry_hz
+        fast_us = 1e6 / cfg.telemetry_hz
+        slow_us = 1e6 / min(cfg.telemetry_hz, cfg.slow_telemetry_hz)
         ekf_msg = (R.MAVLINK_MSG_ID_ESTIMATOR_STATUS if self.autopilot == "px4"
                    else R.MAVLINK_MSG_ID_EKF_STATUS_REPORT)
         for msg_id in (R.MAVLINK_MSG_ID_LOCAL_POSITION_NED, R.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
                        R.MAVLINK_MSG_ID_ATTITUDE, R.MAVLINK_MSG_ID_SYS_STATUS, ekf_msg):
+            slow = msg_id in (R.MAVLINK_MSG_ID_SYS_STATUS, ekf_msg)
+            interval_us = slow_us if slow else fast_us
             try:
                 yield from self.command(R.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, interval_us))
             except CommandError as err:
