@@ -322,7 +322,9 @@ def test_cmds_equal_the_controller_for_the_same_inputs(swarm: Swarm) -> None:
     swarm.publish(1.0)
     swarm.wait_all_stepped()
     turned = [c for _, c in swarm.steps("uav1") if "uav1" in c.nbr_seq]
-    assert 30 <= len(turned) <= 50, len(turned)
+    # ~50 samples follow the report; the state and the own samples come on different
+    # zenoh subscriber threads, so the yaw may land a sample or two early or late
+    assert 30 <= len(turned) <= 53, len(turned)
     assert any(st.yaw_mismatch and st.yaw_rad == math.radians(17.0)
                for st in swarm.rx.status["uav1"])  # fmt: skip
     for a in IDS:
