@@ -2,8 +2,9 @@
 
 For N in (4, 16): one ``swarm vehicles`` process with N simulated vehicles and N
 ``swarm bridge mavlink`` processes streaming at 50 Hz (not armed: the stream starts after
-discovery; the failsafe is pushed out of the window). The vehicle process timestamps each
-SET_POSITION_TARGET_LOCAL_NED on arrival (monotonic ns, its ``--trace``); from those we
+discovery; the failsafe is pushed out of the window). The vehicle process records each
+SET_POSITION_TARGET_LOCAL_NED with the kernel's receive stamp (SO_TIMESTAMPNS, so its own
+loop's load does not count against the bridge; its ``--trace``); from those we
 report the interval statistics (p50/p99 of the interval, p99 of |interval - 20 ms|) and
 each bridge's CPU use (user + system CPU time from /proc over the window / wall time).
 Target: interval jitter p99 <= 5 ms.

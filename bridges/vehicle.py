@@ -47,12 +47,14 @@ bad or missing signature are counted and dropped, never acted on.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import math
 import select
 import signal
 import socket
+import struct
 import sys
 import threading
 import time
@@ -591,6 +593,21 @@ class SimVehicle:
                 "setpoints": self.setpoints_received, "mode": self.mode, "armed": self.armed}
 
 
+# Linux's SO_TIMESTAMPNS (= SCM_TIMESTAMPNS) is not exported by Python's socket module
+_SO_TIMESTAMPNS: Final[int | None] = 35 if sys.platform == "linux" else None
+_TIMESPEC = struct.Struct("@qq")
+_ANC_SIZE: Final[int] = socket.CMSG_SPACE(_TIMESPEC.size) if _SO_TIMESTAMPNS else 0
+
+
+def _kernel_stamp_ns(ancdata: list[tuple[int, int, bytes]]) -> int | None:
+    """The SCM_TIMESTAMPNS receive stamp in ``ancdata`` (epoch ns), if there is one."""
+    for level, kind, data in ancdata:
+        if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(data) >= _TIMESPEC.size:
+            sec, nsec = _TIMESPEC.unpack_from(data)
+            return sec * 1_000_000_000 + nsec
+    return None
+
+
 class Fleet:
     """The scenario's vehicles on their UDP sockets, paced against the wall clock.
 
@@ -639,6 +656,9 @@ class Fleet:
             for k, agent in enumerate(scenario.agents):
                 sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+                if _SO_TIMESTAMPNS is not None:  # kernel arrival stamps (see _drain)
+                    with contextlib.suppress(OSError):
+                        sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
                 port = vehicle_port(base_port, k)
                 try:
                     sock.bind((host, port))
@@ -676,15 +696,26 @@ class Fleet:
         self.socks = []
 
     def _drain(self, sock: socket.socket, vehicle: SimVehicle) -> None:
+        """Hand every queued datagram to ``vehicle``.
+
+        The arrival time (``t_ns``, CLOCK_MONOTONIC ns, as the trace's readers expect) is
+        the kernel's receive stamp (SO_TIMESTAMPNS) where Linux gives one, so that setpoint
+        intervals measure the sender's stream and not how late this loop got round to the
+        socket; else the time of the read.
+        """
         while True:
             try:
-                data, addr = sock.recvfrom(65535)
+                data, ancdata, _flags, addr = sock.recvmsg(65535, _ANC_SIZE)
             except (BlockingIOError, InterruptedError):
                 return
             except OSError:  # ICMP errors surface on the next recv: nothing to do
                 return
-            t_ns = time.monotonic_ns()
-            vehicle.receive(data, addr, (t_ns / 1e9 - self._t0_mono) * self.speed, t_ns)
+            now_mono_ns = time.monotonic_ns()
+            t_ns = now_mono_ns
+            stamp = _kernel_stamp_ns(ancdata)
+            if stamp is not None:  # the kernel stamps CLOCK_REALTIME: shift to monotonic
+                t_ns = min(now_mono_ns, stamp - (time.time_ns() - now_mono_ns))
+            vehicle.receive(data, addr, (now_mono_ns / 1e9 - self._t0_mono) * self.speed, t_ns)
 
     def step(self, t_s: float) -> None:
         """Advance every vehicle to simulated time ``t_s`` (sub-steps of <= 20 ms)."""
