@@ -65,7 +65,7 @@ CONTROL_RESEND_S: Final[float] = 1.0
 #: by --speed because the bridge measures them on the wall clock.
 BRIDGE_CMD_TIMEOUT_S: Final[float] = 0.5
 BRIDGE_FAILSAFE_TIMEOUT_S: Final[float] = 2.0
-BRIDGE_RATE_HZ: Final[float] = 20.0
+BRIDGE_RATE_HZ: Final[float] = 50.0  # as fast as the agents' commands (the UWB rate)
 #: From ROUTER_MIN_UAVS on, the setpoint rate at speed 1 (the issue's floor): every
 #: setpoint is a datagram the vehicles process parses in Python.
 BRIDGE_RATE_LARGE_HZ: Final[float] = 10.0
@@ -341,8 +341,7 @@ class Launch:
             "--cmd-timeout", repr(BRIDGE_CMD_TIMEOUT_S / x),
             "--failsafe-timeout", repr(BRIDGE_FAILSAFE_TIMEOUT_S / x),
         ] if x != 1.0 else []
-        if x != 1.0 or rate_hz != BRIDGE_RATE_HZ:
-            bridge_speed += ["--rate", repr(min(BRIDGE_RATE_MAX_HZ, rate_hz * x))]
+        bridge_speed += ["--rate", repr(min(BRIDGE_RATE_MAX_HZ, rate_hz * x))]
         for agent in self.ids:
             self._add(f"agent-{agent}", "agent",
                       swarm_argv("agent", "--id", agent, "--scenario", sc,
