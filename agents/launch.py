@@ -69,7 +69,9 @@ BRIDGE_RATE_HZ: Final[float] = 50.0  # as fast as the agents' commands (the UWB 
 #: From ROUTER_MIN_UAVS on, the setpoint rate at speed 1 (the issue's floor): every
 #: setpoint is a datagram the vehicles process parses in Python.
 BRIDGE_RATE_LARGE_HZ: Final[float] = 10.0
-BRIDGE_RATE_MAX_HZ: Final[float] = 50.0
+#: wall-clock cap on the scaled setpoint rate: at --speed 4 a 50 Hz cap is 12.5 Hz of
+#: simulated time, and that hold-last-setpoint lag broke paper-noisy's links
+BRIDGE_RATE_MAX_HZ: Final[float] = 200.0
 #: From this many UAVs on, ``swarm up`` puts a router in the middle by default (a star of
 #: zenoh clients instead of a mesh of peers; see ``Launch._bus_args``).
 ROUTER_MIN_UAVS: Final[int] = 8
