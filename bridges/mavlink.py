@@ -168,7 +168,9 @@ class BridgeConfig:
     heartbeat_timeout_s: float = 30.0
     ekf_timeout_s: float = 120.0
     ack_timeout_s: float = 1.0
-    retries: int = 3
+    #: sends of one command before giving up: a radio (or a lossy test link) drops a
+    #: command or its ACK now and then, and a take-off must not fail for one lost packet
+    retries: int = 5
     prestream_s: float = 1.2
     climb_mps: float = 1.0
     source_system: int = 255

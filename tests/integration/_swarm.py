@@ -466,7 +466,8 @@ class Swarm:
     def wait_airborne(self) -> None:
         assert self.obs is not None
         target = AIRBORNE_FRAC * self.sc.altitude_m
-        timeout = (20.0 + 2.0 * self.sc.altitude_m) / self.speed + 20.0
+        # generous: over a lossy link a command or its ACK is resent after 1 s each time
+        timeout = (20.0 + 2.0 * self.sc.altitude_m) / self.speed + 45.0
 
         def up() -> bool:
             h = self.heights()
