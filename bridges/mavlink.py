@@ -740,8 +740,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """``swarm bridge mavlink``: run until SIGINT/SIGTERM; exit 1 on a fatal MAVLink error."""
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
-                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    from swarm.cli import setup_logging
+
+    setup_logging(args.verbose)
     from swarm.bus import Bus, BusError, options_from_args
     from swarm.config import ConfigError, load_scenario
     from swarm.keys import agent_key, alive_key, ctl_key

@@ -205,8 +205,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("-v", "--verbose", action="store_true")
     add_bus_arguments(p)
     args = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
-                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    from swarm.cli import setup_logging
+
+    setup_logging(args.verbose)
     from swarm.config import ConfigError, load_scenario
     from swarm.keys import agent_key
 

@@ -840,8 +840,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """``swarm vehicles``: run the simulated fleet until SIGINT/SIGTERM."""
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
-                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    from swarm.cli import setup_logging
+
+    setup_logging(args.verbose)
     from swarm.config import ConfigError, load_scenario
 
     try:
