@@ -266,6 +266,8 @@ class Netns:
 
     ``uav[agent]``: the UAV's namespace (its agent and bridge), ``ground``: router,
     recorders, monitor, observer; ``sim``: the simulated vehicles (the UAVs' "hardware").
+    ``uav_connect``: the zenoh endpoint the UAVs' processes connect to instead of the
+    router's (a delaying relay on the ground, test_netns); None: the router's.
     """
 
     ground: str
@@ -273,9 +275,16 @@ class Netns:
     uav: dict[str, str]
     router_ip: str
     sim_ip: str
+    uav_connect: str | None = None
 
     def prefix(self, ns: str) -> list[str]:
         return ["ip", "netns", "exec", ns]
+
+    def endpoint(self, group: str, router: str) -> str:
+        """The endpoint a process of ``group`` connects to (``router``: the router's)."""
+        if group in ("agent", "bridge") and self.uav_connect is not None:
+            return self.uav_connect
+        return router
 
 
 @dataclass
@@ -345,8 +354,9 @@ class Swarm:
             return n.prefix(n.sim)
         return n.prefix(n.ground)
 
-    def _bus(self) -> list[str]:
-        return ["--mode", self.mode, "--connect", self.endpoint, "--no-multicast"]
+    def _bus(self, group: str = "") -> list[str]:
+        ep = self.netns.endpoint(group, self.endpoint) if self.netns else self.endpoint
+        return ["--mode", self.mode, "--connect", ep, "--no-multicast"]
 
     def _add(self, spec: Spec) -> None:
         self.specs[spec.name] = spec
@@ -380,12 +390,13 @@ class Swarm:
         for agent in self.ids:
             self._add(Spec(f"agent-{agent}", "agent", self._ns("agent", agent) + swarm_argv(
                 "agent", "--id", agent, "--scenario", sc, "--position-source", "uwb",
-                *agent_speed, *self._bus()), token=keys.alive_key(sw, agent)))
+                "--state-dir", str(self.tmp / "state"), *agent_speed, *self._bus("agent")),
+                token=keys.alive_key(sw, agent)))
         for k, agent in enumerate(self.ids):
             url = f"udpout:{host}:{base + 10 * k}"
             self._add(Spec(f"bridge-{agent}", "bridge", self._ns("bridge", agent) + swarm_argv(
                 "bridge", "mavlink", "--id", agent, "--mavlink", url, "--arm", "--takeoff",
-                repr(self.sc.altitude_m), "--scenario", sc, *bridge_speed, *self._bus()),
+                repr(self.sc.altitude_m), "--scenario", sc, *bridge_speed, *self._bus("bridge")),
                 token=keys.process_alive_key(sw, agent, "bridge")))
 
     # ---- processes
