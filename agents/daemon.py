@@ -80,15 +80,19 @@ from __future__ import annotations
 
 import argparse
 import collections
+import json
 import logging
 import math
+import os
 import queue
 import signal
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from swarm import keys
@@ -108,12 +112,14 @@ __all__ = [
     "AgentCore",
     "CollisionGate",
     "CoreConfig",
+    "ResumeFile",
     "StepOutput",
     "build_controller",
     "core_config",
     "gate_for",
     "main",
     "run_agent",
+    "watchers_of",
 ]
 
 log = logging.getLogger("swarm.agent")
@@ -142,6 +148,10 @@ class CoreConfig:
     the sector index of each out-edge (same order). collision_ids: other agents whose
     pose is used for collision avoidance (empty when collision is disabled);
     attraction_ids: targets of the optional attraction term (their pose is needed too).
+    watchers: agents that sense this one (an edge watcher -> me) and whose ``cmd`` mode
+    this agent follows: while one of them holds, is idle or is silent, this agent holds
+    too (``safety.hold_with_watchers``; edges on a directed cycle excluded, see
+    :func:`watchers_of`).
     """
 
     agent_id: str
@@ -158,6 +168,7 @@ class CoreConfig:
     hold_rate_hz: float = 10.0
     status_hz: float = 5.0
     altitude_m: float = 0.0
+    watchers: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if self.position_source not in ("uwb", "mavlink"):
@@ -197,6 +208,12 @@ class _Nbr:
 
 
 @dataclass
+class _Watcher:
+    mode: str
+    arrival_mono_ns: int
+
+
+@dataclass
 class _Counters:
     cmd: int = 0
     pose: int = 0
@@ -217,12 +234,17 @@ class AgentCore:
     controller: Any
     started: bool = False
     start_t0_ns: int | None = None
+    #: Reference origin of a previous run of this agent (its state file after a crash):
+    #: taken at start instead of the first sample, so the leader keeps its phase.
+    resume_t0_ns: int | None = None
     hold_ctl: str | None = None
     estop: bool = False
     yaw_rad: float = 0.0
     yaw_state_seq: int | None = None
+    own_armed: bool | None = None  # from the own bridge's latest VehicleState
     invalid: dict[str, int] = field(default_factory=dict)
     _nbrs: dict[str, _Nbr] = field(default_factory=dict)
+    _watch: dict[str, _Watcher] = field(default_factory=dict)
     _seq: _Counters = field(default_factory=_Counters)
     _last_t_ns: int | None = None
     _last_own_mono_ns: int | None = None
@@ -245,6 +267,9 @@ class AgentCore:
         self._subscribed = frozenset(self.config.subscribed_ids)
         self._pose_keys = {
             keys.agent_key(self.config.swarm, j, "pose"): j for j in self.config.subscribed_ids
+        }
+        self._watch_keys = {
+            keys.agent_key(self.config.swarm, w, "cmd"): w for w in self.config.watchers
         }
 
     # ----------------------------------------------------------------- bookkeeping
@@ -279,6 +304,7 @@ class AgentCore:
         if msg.agent != self.config.agent_id:
             self.count_invalid(key)
             return None
+        self.own_armed = bool(msg.armed)
         if msg.yaw_rad is not None:
             self.yaw_rad = float(msg.yaw_rad)
             self.yaw_state_seq = int(msg.seq)
@@ -297,6 +323,28 @@ class AgentCore:
             self.count_invalid(key)
             return
         self._nbrs[sender] = _Nbr((x, y), int(msg.seq), mono_ns)
+
+    def on_watcher_cmd(self, key: str, msg: VelocityCmd, mono_ns: int) -> None:
+        """A watcher's ``VelocityCmd`` arrived: remember its mode and arrival time."""
+        sender = self._watch_keys.get(key)
+        if sender != msg.agent:
+            self.count_invalid(key)
+            return
+        self._watch[sender] = _Watcher(str(msg.mode), mono_ns)
+
+    def _watcher_problems(self, mono_ns: int) -> list[str]:
+        out = []
+        for w in self.config.watchers:
+            last = self._watch.get(w)
+            if last is None:
+                out.append(f"in-neighbour {w} missing")
+                continue
+            age_ns = mono_ns - last.arrival_mono_ns
+            if age_ns > self._stale_ns:
+                out.append(f"in-neighbour {w} silent ({age_ns / 1e9:.2f} s)")
+            elif last.mode != "track":
+                out.append(f"in-neighbour {w} {'holding' if last.mode == 'hold' else last.mode}")
+        return out
 
     def on_control(self, key: str, msg: Control, mono_ns: int) -> None:
         """A ground ``Control``; ignored unless addressed to this agent or ``*``."""
@@ -354,13 +402,22 @@ class AgentCore:
                     problems.append(f"neighbour {j} stale ({age_ns / 1e9:.2f} s)")
             elif j in cfg.out_targets:
                 problems.append(f"neighbour {j} missing")
+        if self.started:
+            problems.extend(self._watcher_problems(mono_ns))
         reason = self._latched_reason()
         if reason is None and problems:
             reason = "; ".join(problems)
 
         if self.started and self.start_t0_ns is None:
-            self.start_t0_ns = t_ns
-            log.info("reference origin t0_ns=%d (first own sample after start)", t_ns)
+            resume = self.resume_t0_ns
+            # Only mid-flight: a disarmed vehicle means a new flight, with a new origin.
+            if resume is not None and resume <= t_ns and self.own_armed:
+                self.start_t0_ns = resume
+                log.warning("reference origin t0_ns=%d kept from the previous run "
+                            "(t_ref %.2f s)", resume, (t_ns - resume) / 1e9)
+            else:
+                self.start_t0_ns = t_ns
+                log.info("reference origin t0_ns=%d (first own sample after start)", t_ns)
         t_ref_s = (t_ns - self.start_t0_ns) / 1e9 if self.start_t0_ns is not None else 0.0
         if self.yaw_state_seq is not None:
             nbr_seq[cfg.agent_id] = self.yaw_state_seq
@@ -397,6 +454,7 @@ class AgentCore:
             reason=out_reason,
             src_t_ns=t_ns,
             nbr_seq=nbr_seq,
+            ref_t0_ns=self.start_t0_ns,
         )
         self._seq.cmd += 1
         fp, fv = result.filtered_pos_m, result.vel_est_mps
@@ -542,6 +600,9 @@ class AgentCore:
         if kind == "ctl":
             self.on_control(key, msg, mono_ns)
             return None
+        if kind == "watch":
+            self.on_watcher_cmd(key, msg, mono_ns)
+            return None
         raise ValueError(f"unknown event kind {kind!r}")
 
 
@@ -637,7 +698,36 @@ def core_config(
         position_source=position_source,
         status_hz=status_hz,
         altitude_m=scenario.altitude_m,
+        watchers=watchers_of(scenario, agent_id) if scenario.safety.hold_with_watchers else (),
     )
+
+
+def watchers_of(scenario: Any, agent_id: str) -> tuple[str, ...]:
+    """Agents with an edge to ``agent_id`` whose holds it follows, in edge order.
+
+    An edge w -> me on a directed cycle (me reaches w along the edges) is left out: there
+    two agents could hold each other forever after the first cause has gone. Forests (the
+    paper's stable graphs) have no cycles, so there every in-neighbour counts.
+    """
+    me = scenario.agent_index(agent_id)
+    succ: dict[int, list[int]] = {}
+    for a, b in scenario.edges:
+        succ.setdefault(a, []).append(b)
+
+    def reaches(src: int, dst: int) -> bool:
+        seen, todo = {src}, [src]
+        while todo:
+            for n in succ.get(todo.pop(), ()):
+                if n == dst:
+                    return True
+                if n not in seen:
+                    seen.add(n)
+                    todo.append(n)
+        return False
+
+    out = dict.fromkeys(scenario.agents[a].id for a, b in scenario.edges
+                        if b == me and a != me and not reaches(me, a))
+    return tuple(out)
 
 
 class CollisionGate:
@@ -745,6 +835,79 @@ class _RateLimitedLog:
             log.warning(text, *args)
 
 
+#: A resume file older than this (s, wall) is a previous flight's, not a crash's.
+RESUME_WINDOW_S = 60.0
+#: How often a started agent refreshes its resume file (ns, monotonic).
+RESUME_PERIOD_NS = 1_000_000_000
+
+
+def default_state_dir() -> Path:
+    """``$XDG_RUNTIME_DIR/fovswarm``, else ``<tmp>/fovswarm-<uid>``: cleared at reboot, as a
+    crash-resume record should be."""
+    runtime = os.environ.get("XDG_RUNTIME_DIR")
+    if runtime:
+        return Path(runtime) / "fovswarm"
+    return Path(tempfile.gettempdir()) / f"fovswarm-{os.getuid()}"
+
+
+class ResumeFile:
+    """The agent's crash-resume record, ``<dir>/<swarm>-<agent>.json``.
+
+    Holds the leader reference's origin (``ref_t0_ns``, own sample clock) and the wall time
+    of its last refresh. A started agent refreshes it every second; a clean stop removes
+    it. A restarted agent whose file is younger than :data:`RESUME_WINDOW_S`, and whose
+    vehicle is armed at ``start``, keeps that origin: the leader continues its profile's
+    phase instead of starting it again from t = 0 (for the cosine: its 1 m/s peak) in the
+    middle of a flight. Any problem with the file is logged and the file ignored.
+    """
+
+    def __init__(self, directory: Path, swarm: str, agent: str) -> None:
+        self.path = Path(directory) / f"{swarm}-{agent}.json"
+        self.swarm, self.agent = swarm, agent
+
+    def load(self, wall_ns: int, window_s: float = RESUME_WINDOW_S) -> int | None:
+        """The ``ref_t0_ns`` of a crashed run of this agent, or None."""
+        try:
+            raw = self.path.read_bytes()
+        except FileNotFoundError:
+            return None
+        except OSError as exc:
+            log.warning("resume file %s unreadable (%s): ignored", self.path, exc)
+            return None
+        try:
+            data = json.loads(raw)
+            t0, updated = data["ref_t0_ns"], data["updated_ns"]
+            if data.get("swarm") != self.swarm or data.get("agent") != self.agent:
+                raise ValueError(f"it is {data.get('swarm')!r}/{data.get('agent')!r}'s")
+            if not (isinstance(t0, int) and isinstance(updated, int)) or isinstance(t0, bool):
+                raise ValueError("ref_t0_ns and updated_ns must be integers")
+        except (ValueError, KeyError, TypeError) as exc:
+            log.warning("resume file %s invalid (%s): ignored", self.path, exc)
+            return None
+        age_s = (wall_ns - updated) / 1e9
+        if not 0.0 <= age_s <= window_s:
+            log.info("resume file %s is %.0f s old: a previous flight's, ignored", self.path, age_s)
+            return None
+        log.warning("resume file %s: a crashed run %.1f s ago, reference origin %d",
+                    self.path, age_s, t0)
+        return t0
+
+    def save(self, ref_t0_ns: int, wall_ns: int) -> None:
+        """Write atomically (a crash mid-write leaves the old file or none)."""
+        data = {"swarm": self.swarm, "agent": self.agent, "ref_t0_ns": int(ref_t0_ns),
+                "updated_ns": int(wall_ns)}
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(data))
+        os.replace(tmp, self.path)
+
+    def remove(self) -> None:
+        try:
+            self.path.unlink()
+        except FileNotFoundError:
+            pass
+
+
 def run_agent(
     scenario: Any,
     agent_id: str,
@@ -755,12 +918,14 @@ def run_agent(
     status_hz: float = 5.0,
     stop: threading.Event | None = None,
     ready: Any = None,
+    state_dir: Path | None = None,
 ) -> int:
     """Run the agent until ``stop`` is set; returns the exit code (0 on a clean stop).
 
     Opens the bus, subscribes (own uwb/state, the neighbours' pose, ctl), declares the
     liveliness token, calls ``ready()`` and runs the worker thread. On stop: a final zero
-    cmd and status, the token dropped, the session closed.
+    cmd and status, the token dropped, the session closed. ``state_dir``: where the
+    :class:`ResumeFile` lives (None: no resume across restarts).
     """
     from swarm import bus as busmod
 
@@ -768,6 +933,10 @@ def run_agent(
         scenario, agent_id, position_source=position_source, stale_s=stale_s, status_hz=status_hz
     )
     core = AgentCore(config=cfg, controller=build_controller(scenario, agent_id))
+    resume = ResumeFile(state_dir, cfg.swarm, agent_id) if state_dir is not None else None
+    if resume is not None:
+        core.resume_t0_ns = resume.load(time.time_ns())
+    next_resume_ns = [0]
     errors = _RateLimitedLog()
     stop = stop or threading.Event()
     # Two hand-over queues, both drained by the one worker thread. Events that need a
@@ -794,6 +963,8 @@ def run_agent(
     # Neighbour poses come raw and the worker decodes them (in arrival order, invalid ones
     # counted on their key): the zenoh callback thread only timestamps and hands over.
     pose_keys = frozenset(keys.agent_key(sw, j, "pose") for j in cfg.subscribed_ids)
+    # The watchers' commands (their mode: see CoreConfig.watchers) take the same path.
+    watch_keys = frozenset(keys.agent_key(sw, w, "cmd") for w in cfg.watchers)
     # Collision candidates that are not out-neighbours or attraction targets are gated
     # by distance (CollisionGate): with 16 UAVs in a grid most of them are far, and their
     # 50 Hz poses were 15 of every 16 samples an agent received.
@@ -804,7 +975,7 @@ def run_agent(
     next_gate = [0]
 
     def enqueue_pose(key: str, payload: bytes) -> None:
-        if key in pose_keys:
+        if key in pose_keys or key in watch_keys:
             poses.put((key, payload, mono()))
 
     def apply_poses(upto_ns: int) -> None:
@@ -815,17 +986,22 @@ def run_agent(
                 break
         while pending and pending[0][2] <= upto_ns:
             key, payload, arrival_ns = pending.popleft()
+            is_pose = key in pose_keys
+            what = "pose" if is_pose else "cmd"
             try:
-                msg = decode(Pose, payload)
+                msg = decode(Pose if is_pose else VelocityCmd, payload)
             except MessageError as exc:  # counted on its key, as the bus counts the others
                 core.count_invalid(key)
-                errors.warning(key, "%s: invalid pose dropped: %s", key, exc)
+                errors.warning(key, "%s: invalid %s dropped: %s", key, what, exc)
                 continue
             try:
-                core.on_pose(key, msg, arrival_ns)
+                if is_pose:
+                    core.on_pose(key, msg, arrival_ns)
+                else:
+                    core.on_watcher_cmd(key, msg, arrival_ns)
             except Exception as exc:
                 core.count_invalid(key)
-                errors.warning(key, "%s: dropped a pose that failed: %r", key, exc)
+                errors.warning(key, "%s: dropped a %s that failed: %r", key, what, exc)
 
     with busmod.Bus.open(bus_options) as bus:
         # cmd and pose are reliable (the bridge and replay must get every one) and express
@@ -858,6 +1034,8 @@ def run_agent(
         fixed = [j for j in cfg.subscribed_ids if gate is None or j not in gate.candidates]
         for j in fixed:
             subs.append(bus.subscribe_raw(keys.agent_key(sw, j, "pose"), enqueue_pose))
+        for w in cfg.watchers:
+            subs.append(bus.subscribe_raw(keys.agent_key(sw, w, "cmd"), enqueue_pose))
         gated: dict[str, Any] = {}
 
         def regate(now_ns: int) -> None:
@@ -876,6 +1054,10 @@ def run_agent(
 
         if gate is not None:
             regate(mono())
+        # The first pose and cmd of a (re)started agent must not fall into the gap while
+        # gossip moves its routes from a brokering peer to direct links.
+        if not bus.wait_settled(quiet_s=0.3, timeout_s=3.0):
+            log.warning("zenoh links still changing after 3 s; publishing anyway")
         token = bus.liveliness_token(keys.alive_key(sw, agent_id))
 
         def publish_status() -> None:
@@ -925,6 +1107,13 @@ def run_agent(
                         publish_status()
                 except Exception as exc:
                     errors.warning("timer", "timer step failed: %r", exc)
+                if resume is not None and core.start_t0_ns is not None and (
+                        now >= next_resume_ns[0]):
+                    next_resume_ns[0] = now + RESUME_PERIOD_NS
+                    try:
+                        resume.save(core.start_t0_ns, time.time_ns())
+                    except OSError as exc:  # a full disk must not stop the control loop
+                        errors.warning("resume", "resume file %s: %s", resume.path, exc)
             # Shutdown: a final zero command and a status the ground can see.
             try:
                 cmd, status = core.final(mono(), time.time_ns(), bus.invalid_counts())
@@ -948,6 +1137,8 @@ def run_agent(
             for sub in [*subs, *gated.values()]:
                 _undeclare(sub)
             _undeclare(token)
+    if resume is not None and not thread.is_alive():
+        resume.remove()  # a clean stop: the next start is a new flight
     return 0
 
 
@@ -984,6 +1175,12 @@ def _parser() -> argparse.ArgumentParser:
         help="age (s) after which data is stale (default: the scenario's safety.stale_s)",
     )
     p.add_argument("--status-hz", type=float, default=5.0, help="status rate (default 5 Hz)")
+    p.add_argument("--state-dir", type=Path, default=None, metavar="DIR",
+                   help="where the crash-resume file lives, so that a restarted leader keeps "
+                   "its reference phase (default: $XDG_RUNTIME_DIR/fovswarm or "
+                   "/tmp/fovswarm-<uid>)")
+    p.add_argument("--no-resume", action="store_true",
+                   help="no crash-resume file: a restarted agent starts its reference anew")
     p.add_argument("--force", action="store_true", help="load a scenario that fails its checks")
     p.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
     busmod.add_bus_arguments(p)
@@ -1040,6 +1237,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             status_hz=args.status_hz,
             stop=stop,
             ready=ready,
+            state_dir=None if args.no_resume else (args.state_dir or default_state_dir()),
         )
     except busmod.BusError as exc:
         print(f"swarm agent: {exc}", file=sys.stderr)

@@ -348,6 +348,7 @@ class Launch:
             self._add(f"agent-{agent}", "agent",
                       swarm_argv("agent", "--id", agent, "--scenario", sc,
                                  "--position-source", self.position_source, *agent_speed,
+                                 "--state-dir", str(self.out_dir / "state"),
                                  *self._bus_args(endpoint, agent)),
                       token=keys.alive_key(self.swarm, agent), ready=_ready_word)
         alt = self.scenario.altitude_m

@@ -214,7 +214,12 @@ def verify(rec: Recording, scenario: Any) -> VerifyReport:
         poses: dict[str, dict[int, Any]] = {}
         ctrl = build_controller(scenario, agent)
         t0_ns: int | None = None
+        prev_seq = -1
         for cmd in cmds:
+            if cmd.seq < prev_seq:  # the agent restarted: a new filter and a new start
+                ctrl = build_controller(scenario, agent)
+                t0_ns = None
+            prev_seq = cmd.seq
             own = uwb.get(cmd.src_t_ns)
             if own is None:
                 own = state_pos.get(cmd.src_t_ns)
@@ -242,8 +247,10 @@ def verify(rec: Recording, scenario: Any) -> VerifyReport:
                     continue
                 nbrs[j] = (p[0], p[1])
             started = cmd.mode != "idle"
-            if started and t0_ns is None:
-                t0_ns = cmd.src_t_ns
+            if cmd.ref_t0_ns is not None:
+                t0_ns = cmd.ref_t0_ns  # recorded (kept across a restart of the agent)
+            elif started and t0_ns is None:
+                t0_ns = cmd.src_t_ns  # recordings made before the field existed
             t_ref_s = (cmd.src_t_ns - t0_ns) / 1e9 if t0_ns is not None else 0.0
             result = ctrl.step(t_ns=cmd.src_t_ns, own_pos_m=(own[0], own[1]), neighbours_m=nbrs,
                                yaw_rad=yaw, started=started,

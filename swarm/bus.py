@@ -432,6 +432,30 @@ class Bus:
         """Zenoh ids of the routers this session is connected to."""
         return [str(z) for z in self._session.info.routers_zid()]
 
+    def wait_settled(self, *, quiet_s: float = 0.3, timeout_s: float = 3.0) -> bool:
+        """Block until the set of connected peers and routers has not changed for
+        ``quiet_s`` (True) or ``timeout_s`` passed (False).
+
+        Why: a peer that joins a mesh is first reached through a peer that brokers for it,
+        then gossip connects it directly to the others; a sample put while the routes move
+        over can be lost (seen as a one-sample seq gap on a restarted agent's keys). A
+        process that must lose nothing waits here before its first reliable put.
+        """
+        self._check_open("wait_settled")
+        deadline = time.monotonic() + timeout_s
+        last = (sorted(self.peers()), sorted(self.routers()))
+        since = time.monotonic()
+        while True:
+            now = time.monotonic()
+            if now - since >= quiet_s:
+                return True
+            if now >= deadline:
+                return False
+            time.sleep(min(0.02, max(0.0, deadline - now)))
+            links = (sorted(self.peers()), sorted(self.routers()))
+            if links != last:
+                last, since = links, time.monotonic()
+
     # ---- publishing ----
     def publisher(self, key: str, *, reliable: bool | None = None,
                   express: bool = False) -> Publisher:

@@ -171,10 +171,16 @@ class WindConfig:
 
 @dataclass(frozen=True)
 class SafetyConfig:
-    """Agent safety: data older than stale_s → HOLD; yaw mismatch flag threshold."""
+    """Agent safety: data older than stale_s → HOLD; yaw mismatch flag threshold.
+
+    hold_with_watchers: an agent also holds while an agent that senses it (an in-neighbour,
+    i → me) holds, is idle or is silent: a held follower cannot follow, so the agent it
+    keeps in view must not fly away from it. Holds so travel along the links to the leader.
+    """
 
     stale_s: float = 0.5
     yaw_tolerance_rad: float = math.radians(10.0)
+    hold_with_watchers: bool = True
 
 
 @dataclass(frozen=True)
@@ -582,6 +588,7 @@ def parse_scenario(text: str, *, source: str = "<string>", force: bool = False) 
     safety = SafetyConfig(
         stale_s=st.number("stale_s", 0.5, _positive),
         yaw_tolerance_rad=math.radians(st.number("yaw_tolerance_deg", 10.0, _positive)),
+        hold_with_watchers=st.boolean("hold_with_watchers", True),
     )
     st.finish()
 
@@ -828,6 +835,7 @@ def dump_scenario(
         "[safety]",
         f"stale_s = {_fmt(base.safety.stale_s)}",
         f"yaw_tolerance_deg = {_fmt(math.degrees(base.safety.yaw_tolerance_rad))}",
+        f"hold_with_watchers = {'true' if base.safety.hold_with_watchers else 'false'}",
     ]
     for a in agents:
         betas = {s.beta_rad for s in a.sectors}

@@ -637,6 +637,7 @@ class SeqRuns:
     gaps: int
     duplicates: int
     count: int
+    missing: list[int] = field(default_factory=list)  # first missing seqs, for the message
 
 
 def read_seqs(path: Path) -> dict[str, list[int]]:
@@ -655,6 +656,7 @@ def read_seqs(path: Path) -> dict[str, list[int]]:
 def seq_runs(seqs: Sequence[int]) -> SeqRuns:
     runs: list[tuple[int, int]] = []
     gaps = dups = 0
+    missing: list[int] = []
     start = prev = None
     for s in seqs:
         if prev is None:
@@ -668,10 +670,12 @@ def seq_runs(seqs: Sequence[int]) -> SeqRuns:
             start = prev = s
             continue
         gaps += s - prev - 1
+        if s - prev > 1 and len(missing) < 20:
+            missing.extend(range(prev + 1, min(s, prev + 1 + 20 - len(missing))))
         prev = s
     if prev is not None:
         runs.append((start, prev))  # type: ignore[arg-type]
-    return SeqRuns(runs, gaps, dups, len(seqs))
+    return SeqRuns(runs, gaps, dups, len(seqs), missing)
 
 
 def reliable_losses(path: Path) -> dict[str, SeqRuns]:

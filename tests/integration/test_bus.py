@@ -389,3 +389,24 @@ def test_router_reports_busy_port(zenoh_endpoint: str, capsys: pytest.CaptureFix
     assert "Address already in use" in err
     assert threading.current_thread() is threading.main_thread()
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handlers restored
+
+
+def test_wait_settled_returns_once_gossip_has_connected_a_joiner_to_the_mesh(
+        zenoh_endpoint: str) -> None:
+    """c connects only to a; gossip then links it to b directly. After wait_settled, c
+    sees both and a sample from c reaches b (the restart-gap scenario of issue 7)."""
+    with Bus.open(BusOptions(listen=(zenoh_endpoint,))) as a, \
+            Bus.open(BusOptions(connect=(zenoh_endpoint,))) as b:
+        inbox, callback = _collector()
+        key = keys.agent_key(SWARM, "uav1", "pose")
+        b.subscribe(key, Pose, callback)
+        with Bus.open(BusOptions(connect=(zenoh_endpoint,))) as c:
+            t0 = time.monotonic()
+            assert c.wait_settled(quiet_s=0.3, timeout_s=5.0)
+            assert time.monotonic() - t0 >= 0.3  # it did wait a quiet period
+            assert set(c.peers()) == {a.zid, b.zid}, (c.peers(), a.zid, b.zid)
+            pub = c.publisher(key, reliable=True)
+            pub.put(_pose(0))
+            assert inbox.get(timeout=WAIT_S)[1].seq == 0
+        with pytest.raises(BusError, match="closed"):
+            c.wait_settled()

@@ -11,12 +11,12 @@ zenoh: 0.3-1.5 s here on two loaded cores, plus the monitor check) comes back be
 vehicle lands; with the launcher's default at this speed (cmd timeout + failsafe = 1.25 s
 wall) a restarted agent would find its vehicle landing.
 
-Rejoin after an agent's SIGKILL: the ground holds everyone once the sensing agent has gone
-to HOLD (the leader would otherwise fly on and pull on the dead agent's links), then
-restarts the agent, sends it ``start`` and everyone ``resume``. The victim is a follower:
-a restarted *leader* restarts its reference at t = 0 (the cosine profile's 1 m/s peak)
-from a formation that the HOLD froze mid-manoeuvre, which broke uav3->uav4 and uav2->uav3
-in trials here (margins -0.36 m and -1.6 m): a daemon limitation, reported, not tested.
+Rejoin after an agent's SIGKILL: the agent that senses it holds, and the hold travels along
+the links to the leader (``safety.hold_with_watchers``), so nobody flies away from the dead
+agent; the test restarts it and sends it ``start``, and the swarm flies on by itself. A
+restarted *leader* keeps its reference phase (its resume file): before that it started its
+profile again at t = 0 (the cosine's 1 m/s peak) from a formation frozen mid-manoeuvre,
+which broke uav3->uav4 and uav2->uav3 in trials (margins -0.36 m and -1.6 m).
 """
 
 from __future__ import annotations
@@ -96,9 +96,12 @@ def test_sigkill_agent_zero_velocity_hold_lost_then_rejoin(tmp_path: Path) -> No
             lambda st: st.mode == "hold" and victim in st.hold_reason
             and "stale" in st.hold_reason), 3.0)
         hold_after_s = (hold[0] - t_kill) / 1e9
-        # The ground's answer to a lost agent: hold everyone until it is back (the leader
-        # would fly on and pull on the dead agent's link).
-        obs.send("hold")
+        # The leader, which the dead agent kept in view, holds by itself: a hold travels
+        # along the links (safety.hold_with_watchers), so it does not fly away from it.
+        lead = obs.wait(f"{LEADER} in HOLD naming {victim} silent", lambda: obs.first_since(
+            LEADER, "cmd", t_kill, lambda c: c.mode == "hold"
+            and f"in-neighbour {victim} silent" in c.reason), 3.0)
+        lead_after_s = (lead[0] - t_kill) / 1e9
         # ... and the vehicle stops (its reported velocity).
         obs.wait("the dead agent's vehicle at rest", lambda: obs.first_since(
             victim, "state", t_kill, lambda st: speed_mps(st.local_vel_mps) < 0.05), 5.0)
@@ -109,14 +112,16 @@ def test_sigkill_agent_zero_velocity_hold_lost_then_rejoin(tmp_path: Path) -> No
         assert lost, snap["alarms"]
 
         # 4. Same command line again: it rejoins. It is idle until told to start (the safe
-        # default for a new process); start (ignored by the others) and resume everyone.
+        # default for a new process), and the leader holds while it is ("in-neighbour
+        # idle"); once started it tracks, and so the whole swarm flies on by itself.
         t_restart = time.monotonic_ns()
         s.restart(f"agent-{victim}")
         st = obs.last(victim, "state")
         assert st.watchdog in ("zero", "ok") and st.armed, st  # not landing: failsafe not hit
         t_rejoin = time.monotonic_ns()
+        obs.wait(f"{LEADER} holding while {victim} is idle", lambda: obs.first_since(
+            LEADER, "cmd", t_rejoin, lambda c: f"in-neighbour {victim} idle" in c.reason), 3.0)
         obs.send("start", victim)
-        obs.send("resume")
         s.wait_tracking(t_rejoin)
         obs.wait("the bridge streaming its agent's commands again", lambda: obs.first_since(
             victim, "state", t_rejoin, lambda st: st.watchdog == "ok"), 3.0)
@@ -125,9 +130,46 @@ def test_sigkill_agent_zero_velocity_hold_lost_then_rejoin(tmp_path: Path) -> No
         rejoin_s = (t_rejoin - t_restart) / 1e9
         s.land()
     print(f"\nagent SIGKILL: zero setpoint after {dt_zero_s * 1e3:.0f} ms (budget "
-          f"{budget_s * 1e3:.0f}), {sensor} hold after {hold_after_s * 1e3:.0f} ms, restart "
-          f"to up {rejoin_s:.2f} s")
+          f"{budget_s * 1e3:.0f}), {sensor} hold after {hold_after_s * 1e3:.0f} ms, "
+          f"{LEADER} after {lead_after_s * 1e3:.0f} ms, restart to up {rejoin_s:.2f} s")
     assert_nothing_lost(mcap, restarted={victim: 1}, agents=s.ids)
+    _held(report_json(mcap, tmp_path / "report"))
+
+
+@pytest.mark.timeout(150)
+def test_sigkill_leader_and_restart_keeps_its_reference_phase(tmp_path: Path) -> None:
+    """The leader dies mid-profile; uav3 (which senses it) holds, and so does everyone
+    upstream of nothing: uav1 and uav2 follow a still uav3. The restarted leader finds its
+    resume file (vehicle armed: mid-flight) and continues the cosine profile where the
+    clock says it is, not from t = 0; every link holds and nothing is lost."""
+    mcap = tmp_path / "run.mcap"
+    with swarm(tmp_path, recorders={"recorder": mcap}, failsafe_timeout_s=8.0) as s:
+        s.up()
+        s.start_flying()
+        obs = s.obs
+        assert obs is not None
+        s.fly_for(2.0)
+        t0_ns = obs.last(LEADER, "cmd").ref_t0_ns
+        assert t0_ns is not None
+        t_kill = s.kill(f"agent-{LEADER}")
+        obs.wait(f"uav3 in HOLD naming {LEADER} stale", lambda: obs.first_since(
+            "uav3", "status", t_kill, lambda st: st.mode == "hold"
+            and LEADER in st.hold_reason and "stale" in st.hold_reason), 3.0)
+        t_restart = time.monotonic_ns()
+        s.restart(f"agent-{LEADER}")
+        obs.send("start", LEADER)
+        s.wait_tracking(t_restart)
+        hit = obs.first_since(LEADER, "cmd", t_restart, lambda c: c.mode == "track")
+        assert hit is not None
+        first = hit[1]
+        assert first.ref_t0_ns == t0_ns, (first.ref_t0_ns, t0_ns)  # the phase is kept
+        flown_s = (first.src_t_ns - t0_ns) / 1e9
+        assert flown_s > 2.0, flown_s
+        s.fly_for(2.0)
+        s.wait_tracking(time.monotonic_ns())
+        s.land()
+    print(f"\nleader SIGKILL: restarted at reference t = {flown_s:.2f} s (kept, not 0)")
+    assert_nothing_lost(mcap, restarted={LEADER: 1}, agents=s.ids)
     _held(report_json(mcap, tmp_path / "report"))
 
 

@@ -21,7 +21,7 @@ from agents.daemon import (
 )
 from swarm import keys
 from swarm.config import load_scenario
-from swarm.messages import Control, Pose, Uwb, VehicleState, decode, encode
+from swarm.messages import Control, Pose, Uwb, VehicleState, VelocityCmd, decode, encode
 
 MS = 1_000_000
 S = 1_000_000_000
@@ -67,8 +67,16 @@ def own(core, seq, mono, x, y, *, t_ns=None):
     return core.handle("uwb", key(a, "uwb"), uwb(a, seq, t, x, y), mono, T_OFFSET + mono + 7)
 
 
+def watcher_cmd(agent, seq, mode="track"):
+    return VelocityCmd(agent=agent, t_ns=T_OFFSET, seq=seq, vel_mps=(0.0, 0.0, 0.0),
+                       yaw_rate_radps=0.0, mode=mode, reason="", src_t_ns=1)
+
+
 def nbr(core, agent, seq, mono, xy):
+    """A neighbour's pose; from a watcher of ``core`` also a tracking cmd (it flies)."""
     core.handle("pose", key(agent, "pose"), pose(agent, seq, *xy), mono, 0)
+    if agent in core.config.watchers:
+        core.handle("watch", key(agent, "cmd"), watcher_cmd(agent, seq), mono, 0)
 
 
 def feed_all_neighbours(core, scenario, mono, seq=0):
@@ -156,6 +164,8 @@ def test_stale_collision_candidate_is_left_out_without_hold(scenario):
     core.boot(0)
     core.handle("ctl", CTL, ctl("start"), 0, 0)
     nbr(core, "uav1", 0, 0, (0.0, 0.0))  # collision candidate, will go stale
+    # ... whose commands (uav1 senses uav2: a watcher) are fresh
+    core.handle("watch", key("uav1", "cmd"), watcher_cmd("uav1", 1), 550 * MS, 0)
     nbr(core, "uav3", 0, 550 * MS, (9.0, -0.5))
     nbr(core, "uav4", 0, 550 * MS, (13.5, 0.0))
     out = own(core, 0, 600 * MS, 4.5, 1.0)
@@ -227,6 +237,7 @@ def test_leader_reference_time_from_own_samples(scenario):
             core.handle("ctl", CTL, ctl("start"), mono - 1, 0)  # a second start changes nothing
         t = t_base + k * 20 * MS
         p = (13.5, 0.0 + 0.01 * k)
+        core.handle("watch", key("uav3", "cmd"), watcher_cmd("uav3", k), mono - 1, 0)
         outs.append(own(core, k, mono, *p, t_ns=t))
         exp = ref.step(
             t_ns=t,
@@ -292,10 +303,10 @@ def test_invalid_events_are_counted_per_key(scenario):
     assert decode(type(st), encode(st)) == st
 
 
-def state(agent, seq, *, yaw=None, pos=None):
+def state(agent, seq, *, yaw=None, pos=None, armed=True):
     return VehicleState(
         agent=agent, t_ns=T_OFFSET + seq, seq=seq, autopilot="ardupilot", mode="GUIDED",
-        armed=True, local_pos_m=None, local_vel_mps=None, yaw_rad=yaw, lat_deg=None,
+        armed=armed, local_pos_m=None, local_vel_mps=None, yaw_rad=yaw, lat_deg=None,
         lon_deg=None, alt_m=None, scenario_pos_m=pos, heartbeat_age_s=0.1, battery_v=None,
         battery_pct=None, link_lost=0, link_received=1, rejected_signing=0, malformed=0,
         watchdog="ok",
@@ -367,3 +378,100 @@ def test_final_command_and_status_on_shutdown(scenario):
     idle = make_core(scenario, "uav1")
     idle.boot(0)
     assert idle.final(1, 1)[0].mode == "idle"
+
+
+# ---- holds travel along the links (issue 7): an agent holds while one that senses it does
+
+
+def test_watchers_are_the_in_neighbours_off_cycles(scenario):
+    from agents.daemon import watchers_of
+
+    # paper: uav1 -> uav2 -> uav3 -> uav4
+    assert [watchers_of(scenario, a) for a in scenario.ids] == [(), ("uav1",), ("uav2",),
+                                                               ("uav3",)]
+    assert core_config(scenario, "uav4").watchers == ("uav3",)
+    # uav1 -> uav2, and the cycle uav2 -> uav3 -> uav4 -> uav2: only the edge off the cycle
+    cyc = scenario.with_changes(edges=((0, 1), (1, 2), (2, 3), (3, 1)))
+    assert [watchers_of(cyc, a) for a in cyc.ids] == [(), ("uav1",), (), ()]
+
+
+def test_leader_holds_while_its_watcher_holds_is_idle_or_silent(scenario):
+    core = make_core(scenario, "uav4")
+    core.boot(0)
+    core.handle("ctl", CTL, ctl("start"), 0, 0)
+    w = key("uav3", "cmd")
+    assert own(core, 0, 10 * MS, 13.5, 0.0).cmd.reason == "in-neighbour uav3 missing"
+    core.handle("watch", w, watcher_cmd("uav3", 0), 15 * MS, 0)
+    assert own(core, 1, 20 * MS, 13.5, 0.0).cmd.mode == "track"
+    core.handle("watch", w, watcher_cmd("uav3", 1, "hold"), 25 * MS, 0)
+    held = own(core, 2, 30 * MS, 13.5, 0.0).cmd
+    assert (held.mode, held.reason, held.vel_mps) == ("hold", "in-neighbour uav3 holding",
+                                                      (0.0, 0.0, 0.0))
+    core.handle("watch", w, watcher_cmd("uav3", 2, "idle"), 35 * MS, 0)  # restarted, not started
+    assert own(core, 3, 40 * MS, 13.5, 0.0).cmd.reason == "in-neighbour uav3 idle"
+    core.handle("watch", w, watcher_cmd("uav3", 3), 45 * MS, 0)
+    assert own(core, 4, 50 * MS, 13.5, 0.0).cmd.mode == "track"
+    # stale_s (0.5 s) after its last cmd: silent (a dead process)
+    out = own(core, 5, 546 * MS, 13.5, 0.0).cmd
+    assert out.mode == "hold" and out.reason == "in-neighbour uav3 silent (0.50 s)"
+    # a cmd on a watcher key from someone else is counted, not taken
+    core.handle("watch", w, watcher_cmd("uav2", 9), 550 * MS, 0)
+    assert core.invalid == {w: 1}
+    assert own(core, 6, 560 * MS, 13.5, 0.0).cmd.mode == "hold"
+
+
+def test_hold_with_watchers_off_in_the_scenario(scenario):
+    import dataclasses
+
+    sc = scenario.with_changes(
+        safety=dataclasses.replace(scenario.safety, hold_with_watchers=False))
+    core = make_core(sc, "uav4")
+    assert core.config.watchers == ()
+    core.boot(0)
+    core.handle("ctl", CTL, ctl("start"), 0, 0)
+    assert own(core, 0, 10 * MS, 13.5, 0.0).cmd.mode == "track"
+
+
+# ---- a restarted leader keeps its reference phase
+
+
+def test_restarted_leader_keeps_the_reference_origin_when_its_vehicle_is_armed(scenario):
+    t0 = 1_000 * S
+    for armed, want in ((True, t0), (False, t0 + 30 * S), (None, t0 + 30 * S)):
+        core = make_core(scenario, "uav4")
+        core.resume_t0_ns = t0
+        core.boot(0)
+        if armed is not None:
+            core.handle("state", key("uav4", "state"), state("uav4", 0, armed=armed), 1, 0)
+        core.handle("ctl", CTL, ctl("start"), 2, 0)
+        core.handle("watch", key("uav3", "cmd"), watcher_cmd("uav3", 0), 3, 0)
+        out = own(core, 0, 10 * MS, 13.5, 0.0, t_ns=t0 + 30 * S).cmd
+        assert (core.start_t0_ns, out.ref_t0_ns) == (want, want), armed
+        ref = build_controller(scenario, "uav4")
+        exp = ref.step(t_ns=t0 + 30 * S, own_pos_m=(13.5, 0.0), neighbours_m={}, yaw_rad=0.0,
+                       started=True, hold_reason=None, t_ref_s=(t0 + 30 * S - want) / 1e9)
+        assert out.vel_mps[:2] == tuple(exp.cmd_mps)
+    idle = own(make_core(scenario, "uav4"), 0, 10 * MS, 13.5, 0.0).cmd
+    assert idle.ref_t0_ns is None  # not started: no origin yet
+
+
+def test_resume_file_round_trip_window_and_bad_content(tmp_path):
+    from agents.daemon import RESUME_WINDOW_S, ResumeFile
+
+    f = ResumeFile(tmp_path / "state", "paper", "uav4")
+    assert f.load(10 * S) is None  # none yet
+    f.save(123, 10 * S)
+    assert f.load(10 * S + int(RESUME_WINDOW_S * S)) == 123
+    assert f.load(11 * S + int(RESUME_WINDOW_S * S)) is None  # a previous flight's
+    assert f.load(9 * S) is None  # from the future: clock stepped, not trusted
+    assert ResumeFile(tmp_path / "state", "paper", "uav3").load(10 * S) is None
+    other = ResumeFile(tmp_path / "state", "other", "uav4")
+    other.path.write_text(f.path.read_text())  # a copy under the wrong name
+    assert other.load(10 * S) is None
+    for bad in ("{", '{"ref_t0_ns": "1", "updated_ns": 1, "swarm": "paper", "agent": "uav4"}',
+                "[]"):
+        f.path.write_text(bad)
+        assert f.load(10 * S) is None, bad
+    f.remove()
+    f.remove()  # idempotent
+    assert not f.path.exists()
