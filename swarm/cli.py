@@ -36,6 +36,8 @@ _GROUPS: dict[str, dict[str, tuple[str, str, str]]] = {
         "latency": ("agents.bench", "main", "zenoh floor and uwb->cmd pipeline latency"),
         "mavlink": ("bridges.bench", "main", "bridge CPU use and setpoint jitter"),
         "record": ("logs.bench", "main", "recorder and replay throughput"),
+        "scale": ("agents.scale_bench", "main", "swarm up with N UAVs: links, latency, CPU"),
+        "soak": ("agents.soak", "main", "long swarm up: RSS of every process, loss, links"),
     },
     "log": {
         "recover": ("logs.recorder", "recover_main", "make a valid MCAP from a crashed recording"),
