@@ -534,8 +534,17 @@ class MavlinkBridge:
             log.info("%s: already airborne at %.2f m: no take-off", cfg.agent_id, alt)
         elif cfg.takeoff_alt_m is not None:
             # within DISARM_DELAY of arming, or ArduCopter disarms again
-            yield from self.command(R.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, math.nan, 0, 0,
-                                                            cfg.takeoff_alt_m))
+            try:
+                yield from self.command(R.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, math.nan, 0, 0,
+                                                                cfg.takeoff_alt_m))
+            except CommandError as err:
+                # A resend after a lost ACK: the first one took, and ArduCopter refuses a
+                # take-off while it climbs ("need ... landed"). Climbing means it took.
+                alt = self._altitude()
+                if err.result != R.MAV_RESULT_FAILED or alt is None or alt < 0.1:
+                    raise
+                log.warning("%s: take-off already under way at %.2f m (its ACK was lost)",
+                            cfg.agent_id, alt)
             yield from self._wait_altitude(cfg.takeoff_alt_m)
         self._start_stream()
 

@@ -132,7 +132,10 @@ class Relay:
     """UDP relay between a bridge (udpout to ``port``) and a vehicle, which can inject
     datagrams in either direction (garbage, packets from an intruder)."""
 
-    def __init__(self, vehicle_port: int) -> None:
+    def __init__(self, vehicle_port: int,
+                 drop_to_bridge: Callable[[bytes], bool] | None = None) -> None:
+        """``drop_to_bridge(datagram)``: True drops that vehicle -> bridge datagram."""
+        self.drop_to_bridge = drop_to_bridge
         self.vehicle = ("127.0.0.1", vehicle_port)
         self.front = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.front.bind(("127.0.0.1", 0))
@@ -158,6 +161,8 @@ class Relay:
                     self.client = addr
                     self.back.sendto(data, self.vehicle)
                 elif self.client is not None:
+                    if self.drop_to_bridge is not None and self.drop_to_bridge(data):
+                        continue
                     self.front.sendto(data, self.client)
 
     def to_vehicle(self, data: bytes) -> None:

@@ -227,3 +227,47 @@ def test_px4_prestream_offboard_and_offboard_loss(tmp_path: Path, zenoh_endpoint
         assert ev["t_sim"] - last_sp["t_sim"] == pytest.approx(1.0, abs=0.2)
         assert "mode AUTO.LOITER" in trace.events(2)
         assert PX4_MODES["OFFBOARD"] == (6, 0)
+
+
+def test_lost_takeoff_ack_does_not_fail_the_takeoff(tmp_path: Path, zenoh_endpoint: str) -> None:
+    """The first COMMAND_ACK of MAV_CMD_NAV_TAKEOFF is lost on the way back: the bridge
+    sends the command again, and the vehicle (already climbing) refuses it, as ArduCopter
+    does ("need ... landed"). That refusal must not end the take-off: the bridge climbs on
+    and streams. (Under 5 % loss this killed a bridge in 2 of 5 CI runs.)"""
+    base = free_udp_base(1)
+    parser = R.MAVLink(None)
+    parser.robust_parsing = True
+    dropped: list[int] = []
+
+    def first_takeoff_ack(data: bytes) -> bool:
+        try:
+            msgs = parser.parse_buffer(data) or []
+        except Exception:  # not ours to judge: pass it on
+            return False
+        hit = any(m.get_type() == "COMMAND_ACK" and m.command == R.MAV_CMD_NAV_TAKEOFF
+                  for m in msgs)
+        if hit and not dropped:
+            dropped.append(1)
+            return True
+        return False
+
+    watch = StateWatch()
+    with procs() as ps, Bus.open(BusOptions(listen=(zenoh_endpoint,))) as bus:
+        bus.subscribe(agent_key("paper", "uav1", "state"), VehicleState, watch)
+        token = bus.liveliness_token(alive_key("paper", "uav1"))
+        veh, _trace = _vehicles(tmp_path, base, "--no-uwb")
+        ps.append(veh)
+        relay = Relay(base, drop_to_bridge=first_takeoff_ack)
+        try:
+            br = _bridge(tmp_path, "bridge1", "uav1", relay.port, zenoh_endpoint, "--arm",
+                         "--takeoff", "5")
+            ps.append(br)
+            watch.wait(lambda m: m.armed and m.local_pos_m is not None
+                       and m.local_pos_m[2] > 4.7 and m.watchdog != "start", 25,
+                       "take-off to 5 m and streaming")
+            assert dropped, "the relay never saw the take-off ACK"
+            assert br.p.poll() is None, br.stderr()
+            assert "take-off already under way" in br.stderr(), br.stderr()[-2000:]
+        finally:
+            relay.close()
+            token.undeclare()
