@@ -19,9 +19,11 @@ Data flow (keys from :mod:`swarm.keys`; ``<me>`` is ``--id``)::
 Structure: :class:`AgentCore` is the whole state machine and is pure (no zenoh, no clocks,
 no threads): every event carries the receiver's monotonic arrival time ``mono_ns`` and
 the wall-clock time ``wall_ns`` to stamp outgoing messages with. :func:`run_agent` is the
-thin zenoh shell: bus callbacks only timestamp and enqueue (``queue.SimpleQueue``; poses
-in a second queue that does not wake the worker) and one named worker thread owns the
-core, so there are no locks.
+thin zenoh shell: one lock owns the core; an own sample, a state or a control is handled
+in the zenoh callback that brought it (no thread hand-over on the uwb -> cmd path);
+neighbour poses and watchers' commands are only timestamped and queued, and applied, in
+arrival order, before the next event; a timer thread sends the hold commands, status,
+the collision gate's subscriptions and the resume file.
 
 Rules the core implements (documented here once; tests in tests/unit/test_daemon_logic.py):
 
@@ -817,7 +819,6 @@ def gate_for(scenario: Any, candidates: Sequence[str], stale_s: float) -> Collis
 
 # --------------------------------------------------------------------- the zenoh shell
 
-_STOP = object()
 #: How often the worker re-decides which candidates' poses it subscribes, ns.
 GATE_PERIOD_NS = 50_000_000
 
@@ -939,24 +940,45 @@ def run_agent(
     next_resume_ns = [0]
     errors = _RateLimitedLog()
     stop = stop or threading.Event()
-    # Two hand-over queues, both drained by the one worker thread. Events that need a
-    # reaction (own samples, state, controls) go to ``q``, whose get() wakes the worker.
-    # Neighbour poses only matter at the next own sample, so they go to ``poses``, which
-    # nobody waits on: a pose costs no thread wake-up here (3 of 4 wake-ups per swarm
-    # period with four agents, right when the CPU is busiest after a step). Before each
-    # event and timer the worker applies the poses that arrived no later than it, so the
+    # Neighbour poses (and watchers' commands) only matter at the next own sample, so
+    # their callbacks take no lock and wake nobody: they go to ``poses``, and before each
+    # event and timer the lock holder applies those that arrived no later than it, so the
     # order of arrival is kept.
-    q: queue.SimpleQueue[Any] = queue.SimpleQueue()
     poses: queue.SimpleQueue[Any] = queue.SimpleQueue()
     pending: collections.deque[Any] = collections.deque()
     sw = cfg.swarm
     mono = time.monotonic_ns
 
-    def enqueue(kind: str) -> Any:
-        put = q.put
+    # One lock owns the core. Events that need a reaction (own samples, state, controls)
+    # are handled at once in the zenoh callback that brought them: a hand-over to another
+    # thread cost a wake-up on the uwb -> cmd path (its p99, on two loaded cores).
+    lock = threading.Lock()
+    closed = [False]  # after the final command nothing more is published
 
+    def handle(kind: str, key: str, msg: Any, arrival_ns: int) -> None:
+        """One event, with the lock held."""
+        apply_poses(arrival_ns)
+        if gate is not None:
+            if kind == "uwb" and position_source == "uwb":
+                gate.on_own(msg.pos_m)
+            elif kind == "state" and position_source == "mavlink" and (
+                    msg.scenario_pos_m is not None):
+                gate.on_own(msg.scenario_pos_m)
+        try:
+            out = core.handle(kind, key, msg, arrival_ns, time.time_ns())
+            if out is not None:
+                pub_cmd.put(out.cmd)  # the command first: it is what is waited on
+                pub_pose.put(out.pose)
+        except Exception as exc:
+            core.count_invalid(key)
+            errors.warning(key, "%s: dropped an event that failed: %r", key, exc)
+
+    def enqueue(kind: str) -> Any:
         def cb(key: str, msg: Any) -> None:
-            put((kind, key, msg, mono()))  # only timestamp and hand over: the worker owns state
+            arrival_ns = mono()
+            with lock:
+                if not closed[0]:
+                    handle(kind, key, msg, arrival_ns)
 
         return cb
 
@@ -1003,6 +1025,8 @@ def run_agent(
                 core.count_invalid(key)
                 errors.warning(key, "%s: dropped a %s that failed: %r", key, what, exc)
 
+    timer_stop = threading.Event()
+    core.boot(mono())
     with busmod.Bus.open(bus_options) as bus:
         # cmd and pose are reliable (the bridge and replay must get every one) and express
         # (sent at once, not batched: small messages at 50 Hz where latency matters);
@@ -1039,14 +1063,17 @@ def run_agent(
         gated: dict[str, Any] = {}
 
         def regate(now_ns: int) -> None:
+            """Follow the collision gate: call without the lock (zenoh's (un)declare may
+            wait for a running callback, which may be waiting for the lock)."""
             assert gate is not None
-            while True:
-                try:
-                    j, pos_m, t_ns = gate_q.get_nowait()
-                except queue.Empty:
-                    break
-                gate.on_state(j, pos_m, t_ns)
-            needed = gate.needed(now_ns)
+            with lock:
+                while True:
+                    try:
+                        j, pos_m, t_ns = gate_q.get_nowait()
+                    except queue.Empty:
+                        break
+                    gate.on_state(j, pos_m, t_ns)
+                needed = gate.needed(now_ns)
             for j in needed - gated.keys():
                 gated[j] = bus.subscribe_raw(keys.agent_key(sw, j, "pose"), enqueue_pose)
             for j in gated.keys() - needed:
@@ -1063,64 +1090,53 @@ def run_agent(
         def publish_status() -> None:
             pub_status.put(core.status(mono(), time.time_ns(), bus.invalid_counts()))
 
+        def timers(now: int) -> int:
+            """The timer events due at ``now`` (lock held); returns the next deadline."""
+            apply_poses(now)
+            try:
+                cmd = core.tick(now, time.time_ns())
+                if cmd is not None:
+                    pub_cmd.put(cmd)
+                if core.status_due(now):
+                    publish_status()
+            except Exception as exc:
+                errors.warning("timer", "timer step failed: %r", exc)
+            nxt = core.next_deadline_ns(now)
+            if gate is not None:
+                nxt = min(nxt, next_gate[0])
+            return nxt
+
         def worker() -> None:
-            core.boot(mono())
-            while True:
-                now = mono()
-                timeout_s = max(0.0, (core.next_deadline_ns(now) - now) / 1e9)
-                try:
-                    item = q.get(timeout=timeout_s)
-                except queue.Empty:
-                    item = None
-                if item is _STOP:
-                    break
-                if item is not None:
-                    kind, key, msg, arrival_ns = item
-                    apply_poses(arrival_ns)
-                    if gate is not None:
-                        if kind == "uwb" and position_source == "uwb":
-                            gate.on_own(msg.pos_m)
-                        elif kind == "state" and position_source == "mavlink" and (
-                                msg.scenario_pos_m is not None):
-                            gate.on_own(msg.scenario_pos_m)
-                    try:
-                        out = core.handle(kind, key, msg, arrival_ns, time.time_ns())
-                        if out is not None:
-                            pub_cmd.put(out.cmd)  # the command first: it is what is waited on
-                            pub_pose.put(out.pose)
-                    except Exception as exc:
-                        core.count_invalid(key)
-                        errors.warning(key, "%s: dropped an event that failed: %r", key, exc)
-                now = mono()
-                apply_poses(now)
-                if gate is not None and now >= next_gate[0]:
+            """The timer thread: hold commands while the own position is stale, status,
+            the collision gate's subscriptions and the resume file."""
+            while not timer_stop.is_set():
+                with lock:
+                    now = mono()
+                    deadline = timers(now)
+                    gate_due = gate is not None and now >= next_gate[0]
+                    t0 = core.start_t0_ns
+                if gate_due:
                     next_gate[0] = now + GATE_PERIOD_NS
-                    try:
+                    try:  # (un)subscribing outside the lock: zenoh may wait on a callback
                         regate(now)
                     except Exception as exc:
                         errors.warning("gate", "collision gate update failed: %r", exc)
-                try:
-                    cmd = core.tick(now, time.time_ns())
-                    if cmd is not None:
-                        pub_cmd.put(cmd)
-                    if core.status_due(now):
-                        publish_status()
-                except Exception as exc:
-                    errors.warning("timer", "timer step failed: %r", exc)
-                if resume is not None and core.start_t0_ns is not None and (
-                        now >= next_resume_ns[0]):
+                if resume is not None and t0 is not None and now >= next_resume_ns[0]:
                     next_resume_ns[0] = now + RESUME_PERIOD_NS
                     try:
-                        resume.save(core.start_t0_ns, time.time_ns())
+                        resume.save(t0, time.time_ns())
                     except OSError as exc:  # a full disk must not stop the control loop
                         errors.warning("resume", "resume file %s: %s", resume.path, exc)
+                timer_stop.wait(min(0.05, max(0.0, (deadline - mono()) / 1e9)))
             # Shutdown: a final zero command and a status the ground can see.
-            try:
-                cmd, status = core.final(mono(), time.time_ns(), bus.invalid_counts())
-                pub_cmd.put(cmd)
-                pub_status.put(status)
-            except Exception as exc:
-                log.error("final command failed: %r", exc)
+            with lock:
+                closed[0] = True
+                try:
+                    cmd, status = core.final(mono(), time.time_ns(), bus.invalid_counts())
+                    pub_cmd.put(cmd)
+                    pub_status.put(status)
+                except Exception as exc:
+                    log.error("final command failed: %r", exc)
 
         thread = threading.Thread(target=worker, name=f"agent-{agent_id}-worker", daemon=True)
         thread.start()
@@ -1132,7 +1148,7 @@ def run_agent(
                     log.error("worker thread ended unexpectedly")
                     return 1
         finally:
-            q.put(_STOP)
+            timer_stop.set()
             thread.join(timeout=1.5)
             for sub in [*subs, *gated.values()]:
                 _undeclare(sub)
