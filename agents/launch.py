@@ -72,6 +72,12 @@ BRIDGE_RATE_LARGE_HZ: Final[float] = 10.0
 #: wall-clock cap on the scaled setpoint rate: at --speed 4 a 50 Hz cap is 12.5 Hz of
 #: simulated time, and that hold-last-setpoint lag broke paper-noisy's links
 BRIDGE_RATE_MAX_HZ: Final[float] = 200.0
+#: The simulated vehicles' physics tick at speed 1 (their --tick-hz), Hz of wall time:
+#: scaled by --speed so that a tick stays 10 ms of simulated time (at --speed 4 a 100 Hz
+#: wall tick was 40 ms simulated, which also capped the 50 Hz UWB stream at 25 Hz and
+#: broke paper-noisy's links), up to VEHICLE_TICK_MAX_HZ.
+VEHICLE_TICK_HZ: Final[float] = 100.0
+VEHICLE_TICK_MAX_HZ: Final[float] = 500.0
 #: From this many UAVs on, ``swarm up`` puts a router in the middle by default (a star of
 #: zenoh clients instead of a mesh of peers; see ``Launch._bus_args``).
 ROUTER_MIN_UAVS: Final[int] = 8
@@ -79,6 +85,11 @@ ROUTER_MIN_UAVS: Final[int] = 8
 STOP_TIMEOUT_S: Final[float] = 8.0
 RECORDER_STOP_TIMEOUT_S: Final[float] = 30.0
 MCAP_MAGIC: Final[bytes] = b"\x89MCAP0\r\n"
+
+
+def vehicle_tick_hz(speed: float) -> float:
+    """The simulated vehicles' --tick-hz for ``--speed``: 10 ms of simulated time per tick."""
+    return min(VEHICLE_TICK_MAX_HZ, VEHICLE_TICK_HZ * speed)
 
 
 class LaunchError(RuntimeError):
@@ -331,7 +342,8 @@ class Launch:
             base = free_udp_base(len(self.ids))
             self._add("vehicles", "vehicles",
                       swarm_argv("vehicles", "--scenario", sc, "--base-port", str(base),
-                                 *speed, *self._bus_args(endpoint, "sim")),
+                                 *speed, "--tick-hz", repr(vehicle_tick_hz(self.cfg.speed)),
+                                 *self._bus_args(endpoint, "sim")),
                       token=None, ready=lambda line: line.startswith('{"vehicles"'))
             urls = {a: f"udpout:127.0.0.1:{base + 10 * k}" for k, a in enumerate(self.ids)}
         # The agents and bridges have no --speed: their limits are wall-clock seconds, so

@@ -50,6 +50,7 @@ from agents.launch import (  # noqa: E402
     LANDED_M,
     free_tcp_port,
     free_udp_base,
+    vehicle_tick_hz,
 )
 
 #: Kinds the bus sends reliably (swarm.bus.RELIABLE_KINDS): their seq must have no gaps.
@@ -380,6 +381,7 @@ class Swarm:
             base, host = free_udp_base(len(self.ids)), "127.0.0.1"
         self._add(Spec("vehicles", "vehicles", self._ns("vehicles") + swarm_argv(
             "vehicles", "--scenario", sc, "--base-port", str(base), "--host", host, *speed,
+            "--tick-hz", repr(vehicle_tick_hz(self.speed)),
             "--trace", str(self.trace), *self._bus()),
             ready=lambda line: line.startswith('{"vehicles"')))
         agent_speed = ["--stale", repr(self.stale_s)] if self.speed != 1.0 else []
