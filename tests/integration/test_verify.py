@@ -119,7 +119,8 @@ def test_verify_reproduces_a_live_run_to_1e9(live_mcap: Path) -> None:
         # before zenoh had routed the publisher to the recorder's fresh subscription
         assert res["skipped"] <= 3, (agent, res)
         assert all("not recorded" in p for p in res["problems"]), (agent, res)
-        assert res["steps"] == len(steps[agent]), (agent, res["steps"], len(steps[agent]))
+        assert res["steps"] + res["skipped"] == len(steps[agent]), (
+            agent, res["steps"], res["skipped"], len(steps[agent]))
         assert res["max_deviation_mps"] <= TOLERANCE_MPS, (agent, res)
 
 
