@@ -69,6 +69,13 @@ BRIDGE_RATE_HZ: Final[float] = 50.0  # as fast as the agents' commands (the UWB 
 #: From ROUTER_MIN_UAVS on, the setpoint rate at speed 1 (the issue's floor): every
 #: setpoint is a datagram the vehicles process parses in Python.
 BRIDGE_RATE_LARGE_HZ: Final[float] = 10.0
+#: The bridges' VehicleState rate (their --state-hz), and from ROUTER_MIN_UAVS on with
+#: UWB positions: every agent's collision gate takes every state, so with 16 UAVs the
+#: states were a third of all deliveries. 5 Hz still keeps a state younger than the
+#: gate's 0.3 s limit. Scaled by --speed like the other rates, up to BRIDGE_STATE_MAX_HZ.
+BRIDGE_STATE_HZ: Final[float] = 10.0
+BRIDGE_STATE_LARGE_HZ: Final[float] = 5.0
+BRIDGE_STATE_MAX_HZ: Final[float] = 50.0
 #: wall-clock cap on the scaled setpoint rate: at --speed 4 a 50 Hz cap is 12.5 Hz of
 #: simulated time, and that hold-last-setpoint lag broke paper-noisy's links
 BRIDGE_RATE_MAX_HZ: Final[float] = 200.0
@@ -356,6 +363,9 @@ class Launch:
             "--failsafe-timeout", repr(BRIDGE_FAILSAFE_TIMEOUT_S / x),
         ] if x != 1.0 else []
         bridge_speed += ["--rate", repr(min(BRIDGE_RATE_MAX_HZ, rate_hz * x))]
+        large = len(self.ids) >= ROUTER_MIN_UAVS and self.position_source == "uwb"
+        state_hz = BRIDGE_STATE_LARGE_HZ if large else BRIDGE_STATE_HZ
+        bridge_speed += ["--state-hz", repr(min(BRIDGE_STATE_MAX_HZ, state_hz * x))]
         for agent in self.ids:
             self._add(f"agent-{agent}", "agent",
                       swarm_argv("agent", "--id", agent, "--scenario", sc,

@@ -186,7 +186,7 @@ class BridgeConfig:
                 f"failsafe-action: expected 'loiter' or 'land', got {self.failsafe_action!r}"
             )
         for name in ("cmd_timeout_s", "failsafe_timeout_s", "ack_timeout_s", "telemetry_hz",
-                     "slow_telemetry_hz"):
+                     "slow_telemetry_hz", "state_hz"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: must be > 0, got {getattr(self, name)}")
         if self.takeoff_alt_m is not None and not (self.takeoff_alt_m > 0):
@@ -727,6 +727,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--takeoff", type=float, metavar="ALT_M", help="take off to ALT_M (needs --arm)")
     p.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing key (32 bytes)")
     p.add_argument("--rate", type=float, default=20.0, help="setpoint rate, Hz (>= 10)")
+    p.add_argument("--state-hz", type=float, default=10.0,
+                   help="VehicleState publishing rate, Hz (default 10)")
     p.add_argument("--yaw-mode", choices=("hold", "ignore"), default="hold",
                    help="hold the scenario's yaw (0x09C7) or send velocity only (0x0DC7)")
     p.add_argument("--cmd-timeout", type=float, default=0.5, help="cmd age -> zero velocity, s")
@@ -766,6 +768,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             agent_id=args.id, swarm=scenario.swarm, url=args.mavlink, yaw_enu_rad=agent.yaw_rad,
             origin=(scenario.origin.lat_deg, scenario.origin.lon_deg, scenario.origin.alt_m),
             arm=args.arm, takeoff_alt_m=args.takeoff, signing_key=key, rate_hz=args.rate,
+            state_hz=args.state_hz,
             yaw_mode=args.yaw_mode, cmd_timeout_s=args.cmd_timeout,
             failsafe_timeout_s=args.failsafe_timeout, failsafe_action=args.failsafe_action,
             heartbeat_timeout_s=args.heartbeat_timeout,
