@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -117,8 +118,19 @@ def test_verify_reproduces_a_live_run_to_1e9(live_mcap: Path) -> None:
         # every recorded control step (not the timer holds) was re-run; at most the first
         # few, while the agents were still idle, can miss a neighbour pose that was put
         # before zenoh had routed the publisher to the recorder's fresh subscription
-        assert res["skipped"] <= 3, (agent, res)
-        assert all("not recorded" in p for p in res["problems"]), (agent, res)
+        assert res["skipped"] <= 3, f"{agent}: {res}"
+        mode_of = {c.seq: c.mode for c in steps[agent]}
+        for problem in res["problems"]:
+            # Only missing inputs: a pose or the own sample of a start-up step (idle: put
+            # before zenoh had routed it to the fresh recorder), or a yaw state (state is
+            # latest-wins by design and may drop under congestion).
+            m = re.match(r"cmd seq (\d+): (.*)$", problem)
+            assert m is not None, (agent, problem)
+            if "no state seq" in m.group(2):
+                continue
+            assert any(w in m.group(2) for w in ("not recorded", "no own sample")), (
+                agent, problem, res["problems"])
+            assert mode_of.get(int(m.group(1))) == "idle", (agent, problem, res["problems"])
         assert res["steps"] + res["skipped"] == len(steps[agent]), (
             agent, res["steps"], res["skipped"], len(steps[agent]))
         assert res["max_deviation_mps"] <= TOLERANCE_MPS, (agent, res)
