@@ -954,6 +954,12 @@ def run_agent(
     # thread cost a wake-up on the uwb -> cmd path (its p99, on two loaded cores).
     lock = threading.Lock()
     closed = [False]  # after the final command nothing more is published
+    # Own samples and states are dropped until the zenoh links have settled (see
+    # Bus.wait_settled below): the first cmd and pose must not fall into the gap.
+    # Controls count from the start (a ``start`` must not be lost), and so do states
+    # when they are not the position source (they publish nothing; armed and yaw count).
+    live = [False]
+    early_kinds = ("ctl",) if position_source == "mavlink" else ("ctl", "state")
 
     def handle(kind: str, key: str, msg: Any, arrival_ns: int) -> None:
         """One event, with the lock held."""
@@ -977,7 +983,7 @@ def run_agent(
         def cb(key: str, msg: Any) -> None:
             arrival_ns = mono()
             with lock:
-                if not closed[0]:
+                if not closed[0] and (live[0] or kind in early_kinds):
                     handle(kind, key, msg, arrival_ns)
 
         return cb
@@ -1085,6 +1091,8 @@ def run_agent(
         # gossip moves its routes from a brokering peer to direct links.
         if not bus.wait_settled(quiet_s=0.3, timeout_s=3.0):
             log.warning("zenoh links still changing after 3 s; publishing anyway")
+        with lock:
+            live[0] = True
         token = bus.liveliness_token(keys.alive_key(sw, agent_id))
 
         def publish_status() -> None:
