@@ -988,8 +988,8 @@ def run_agent(
 
         return cb
 
-    # Neighbour poses come raw and the worker decodes them (in arrival order, invalid ones
-    # counted on their key): the zenoh callback thread only timestamps and hands over.
+    # Neighbour poses come raw and the lock holder decodes them (in arrival order, invalid
+    # ones counted on their key): their zenoh callback only timestamps and hands over.
     pose_keys = frozenset(keys.agent_key(sw, j, "pose") for j in cfg.subscribed_ids)
     # The watchers' commands (their mode: see CoreConfig.watchers) take the same path.
     watch_keys = frozenset(keys.agent_key(sw, w, "cmd") for w in cfg.watchers)

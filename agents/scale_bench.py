@@ -21,6 +21,7 @@ is <= 10 ms.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import signal
@@ -28,7 +29,8 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -93,7 +95,7 @@ class CpuSampler:
                 self._first[pid] = ("launcher" if pid == self.pid else _role(cmd), ticks)
 
     def end(self) -> None:
-        if self._t0 is None:
+        if self._t0 is None or self.result:  # not begun, or already ended
             return
         wall_s = time.monotonic() - self._t0
         per_role: dict[str, list[float]] = {}
@@ -146,6 +148,69 @@ def flight_latency_ms(mcap_path: Path) -> dict[str, float] | None:
             "max": float(arr.max()), "n": int(arr.size)}
 
 
+@dataclass
+class UpRun:
+    """A finished ``swarm up --json``: its exit code, wall time, the verdict it printed
+    last (None when it printed none), its console (stderr) and the sampler that watched it."""
+
+    exit_code: int | None
+    wall_s: float
+    last: dict[str, Any] | None
+    console: str
+    sampler: Any
+
+
+def run_up(up_args: Sequence[str], *, sampler_for: Callable[[int], Any], timeout_s: float,
+           name: str, interrupt_s: float = 0.0) -> UpRun:
+    """Run ``swarm up *up_args --json`` in its own process group, watched by
+    ``sampler_for(launcher_pid)``: its ``begin()`` and ``end()`` are called at the
+    launcher's "sent start" and "sent land" console lines (the flight window; ``end()``
+    once more when it exits). After ``timeout_s`` it is stopped: SIGINT and
+    ``interrupt_s`` to land and finish (0: none), then SIGKILL."""
+    t0 = time.monotonic()
+    proc = subprocess.Popen([sys.executable, "-m", "swarm.cli", "up", *up_args, "--json"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    sampler = sampler_for(proc.pid)
+    console: list[str] = []
+    out_lines: list[str] = []
+
+    def watch() -> None:
+        assert proc.stderr is not None
+        for line in proc.stderr:
+            console.append(line)
+            if "sent start" in line:
+                sampler.begin()
+            elif "sent land" in line:
+                sampler.end()
+
+    threads = [threading.Thread(target=watch, name=f"{name}-console", daemon=True),
+               threading.Thread(target=lambda: out_lines.extend(proc.stdout or ()),
+                                name=f"{name}-stdout", daemon=True)]
+    for t in threads:
+        t.start()
+    try:
+        proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        console.append(f"{name}: swarm up still running after {timeout_s:.0f} s: stopped\n")
+    finally:
+        if proc.poll() is None and interrupt_s > 0:
+            os.killpg(proc.pid, signal.SIGINT)
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                proc.wait(interrupt_s)
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(10)
+        sampler.end()
+    for t in threads:
+        t.join(5.0)
+    try:
+        last = json.loads("".join(out_lines).strip().splitlines()[-1])
+    except (IndexError, ValueError):
+        last = None
+    return UpRun(proc.returncode, time.monotonic() - t0, last, "".join(console), sampler)
+
+
 def run_one(n: int, duration_s: float, out_root: Path, up_args: Sequence[str] = (), *,
             layout: str = "grid", spacing_m: float | None = None) -> dict[str, Any]:
     out_root.mkdir(parents=True, exist_ok=True)
@@ -155,46 +220,13 @@ def run_one(n: int, duration_s: float, out_root: Path, up_args: Sequence[str] = 
                     "--layout", layout, *spacing, "--out", str(scenario)],
                    check=True, capture_output=True, timeout=120)
     run_dir = out_root / f"run{n}-{layout}"
-    t0 = time.monotonic()
-    proc = subprocess.Popen([sys.executable, "-m", "swarm.cli", "up", str(scenario),
-                             "--duration", str(duration_s), "--out", str(run_dir), "--json",
-                             *up_args],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
-    sampler = CpuSampler(proc.pid)
-    console: list[str] = []
-
-    def watch() -> None:  # the launcher's progress lines mark the flight window
-        assert proc.stderr is not None
-        for line in proc.stderr:
-            console.append(line)
-            if "sent start" in line:
-                sampler.begin()
-            elif "sent land" in line and not sampler.result:
-                sampler.end()
-
-    watcher = threading.Thread(target=watch, name="scale-bench-console", daemon=True)
-    watcher.start()
-    out_lines: list[str] = []
-    reader = threading.Thread(target=lambda: out_lines.extend(proc.stdout or ()),
-                              name="scale-bench-stdout", daemon=True)
-    reader.start()
-    try:
-        proc.wait(timeout=600 + 20 * n)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(10)
-    watcher.join(5)
-    reader.join(5)
-    stdout = "".join(out_lines)
-    wall_s = time.monotonic() - t0
-    result: dict[str, Any] = {"agents": n, "layout": layout, "exit_code": proc.returncode,
-                              "wall_s": wall_s, "cpu": sampler.result}
-    try:
-        last = json.loads(stdout.strip().splitlines()[-1])
-    except (IndexError, ValueError):
-        result["error"] = "".join(console)[-2000:]
+    run = run_up([str(scenario), "--duration", str(duration_s), "--out", str(run_dir), *up_args],
+                 sampler_for=CpuSampler, timeout_s=600 + 20 * n, name="scale-bench")
+    result: dict[str, Any] = {"agents": n, "layout": layout, "exit_code": run.exit_code,
+                              "wall_s": run.wall_s, "cpu": run.sampler.result}
+    last = run.last
+    if last is None:
+        result["error"] = run.console[-2000:]
         return result
     verdict = last.get("verdict") or {}
     result["links_held"] = last.get("links_held")

@@ -19,17 +19,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import signal
-import subprocess
-import sys
 import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from agents.scale_bench import _children, _role
+from agents.scale_bench import _children, _role, run_up
 
 MAX_GROWTH = 0.10
 
@@ -110,52 +106,17 @@ class RssSampler:
 def run_soak(scenario: str, duration_s: float, speed: float, out_dir: Path, *,
              sample_s: float, warmup_s: float, up_args: Sequence[str] = ()) -> dict[str, Any]:
     """Run the soak (see the module docstring) and return its figures."""
-    cmd = [sys.executable, "-m", "swarm.cli", "up", scenario, "--duration", repr(duration_s),
-           "--speed", repr(speed), "--out", str(out_dir), "--json", *up_args]
-    t0 = time.monotonic()
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
-    sampler = RssSampler(proc.pid, sample_s)
-    console: list[str] = []
-
-    def watch() -> None:
-        assert proc.stderr is not None
-        for line in proc.stderr:
-            console.append(line)
-            if "sent start" in line:
-                sampler.begin()
-            elif "sent land" in line:
-                sampler.end()
-
-    threads = [threading.Thread(target=watch, name="soak-console", daemon=True)]
-    out_lines: list[str] = []
-    threads.append(threading.Thread(target=lambda: out_lines.extend(proc.stdout or ()),
-                                    name="soak-stdout", daemon=True))
-    for t in threads:
-        t.start()
-    budget_s = duration_s / speed + 600.0
-    try:
-        proc.wait(timeout=budget_s)
-    except subprocess.TimeoutExpired:
-        console.append(f"soak: swarm up still running after {budget_s:.0f} s: stopped\n")
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGINT)
-            try:
-                proc.wait(60)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait(10)
-        sampler.end()
-    for t in threads:
-        t.join(5.0)
+    run = run_up([scenario, "--duration", repr(duration_s), "--speed", repr(speed),
+                  "--out", str(out_dir), *up_args],
+                 sampler_for=lambda pid: RssSampler(pid, sample_s),
+                 timeout_s=duration_s / speed + 600.0, name="soak", interrupt_s=60.0)
+    sampler = run.sampler
     result: dict[str, Any] = {"scenario": scenario, "duration_s": duration_s, "speed": speed,
-                              "exit_code": proc.returncode, "wall_s": time.monotonic() - t0,
+                              "exit_code": run.exit_code, "wall_s": run.wall_s,
                               "out": str(out_dir), "rss": sampler.summary(warmup_s)}
-    try:
-        last = json.loads("".join(out_lines).strip().splitlines()[-1])
-    except (IndexError, ValueError):
-        result["error"] = "".join(console)[-3000:]
+    last = run.last
+    if last is None:
+        result["error"] = run.console[-3000:]
         result["pass"] = False
         return result
     verdict = last.get("verdict") or {}
