@@ -65,8 +65,11 @@ def test_sigkill_agent_zero_velocity_hold_lost_then_rejoin(tmp_path: Path) -> No
         obs = s.obs
         assert obs is not None
         # Kill it while the leader slows down (its cosine reference near the end of the
-        # first quarter period, 0.1-0.3 m/s), so that the leader, which flies on until the
-        # ground holds everyone, pulls the dead agent's link little.
+        # first quarter period, 0.1-0.3 m/s), so that the leader, until its hold, pulls the
+        # dead agent's link little. First past its peak: on the way up from rest at start
+        # it also crosses 0.1-0.3 m/s, before the others move.
+        obs.wait("the leader past its peak", lambda: speed_mps(
+            obs.last(LEADER, "cmd").vel_mps) > 0.6, 15.0)
         obs.wait("the leader slowing to 0.1-0.3 m/s", lambda: 0.1 < speed_mps(
             obs.last(LEADER, "cmd").vel_mps) < 0.3, 15.0)
         s.wait_tracking(time.monotonic_ns() - 200_000_000)
