@@ -73,6 +73,9 @@ BRIDGE_RATE_LARGE_HZ: Final[float] = 10.0
 #: UWB positions: every agent's collision gate takes every state, so with 16 UAVs the
 #: states were a third of all deliveries. 5 Hz still keeps a state younger than the
 #: gate's 0.3 s limit. Scaled by --speed like the other rates, up to BRIDGE_STATE_MAX_HZ.
+#: The bridges then also ask their autopilots for the position and attitude telemetry at
+#: that rate (--telemetry-hz), not 10 Hz: 240 fewer datagrams/s at 16 UAVs to pack in
+#: the simulated vehicles and to parse in the bridges.
 BRIDGE_STATE_HZ: Final[float] = 10.0
 BRIDGE_STATE_LARGE_HZ: Final[float] = 5.0
 BRIDGE_STATE_MAX_HZ: Final[float] = 50.0
@@ -366,6 +369,8 @@ class Launch:
         large = len(self.ids) >= ROUTER_MIN_UAVS and self.position_source == "uwb"
         state_hz = BRIDGE_STATE_LARGE_HZ if large else BRIDGE_STATE_HZ
         bridge_speed += ["--state-hz", repr(min(BRIDGE_STATE_MAX_HZ, state_hz * x))]
+        if large:  # telemetry no faster than the states made of it (simulated-time Hz)
+            bridge_speed += ["--telemetry-hz", repr(state_hz)]
         for agent in self.ids:
             self._add(f"agent-{agent}", "agent",
                       swarm_argv("agent", "--id", agent, "--scenario", sc,

@@ -729,6 +729,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rate", type=float, default=20.0, help="setpoint rate, Hz (>= 10)")
     p.add_argument("--state-hz", type=float, default=10.0,
                    help="VehicleState publishing rate, Hz (default 10)")
+    p.add_argument("--telemetry-hz", type=float, default=10.0,
+                   help="rate asked of the autopilot for LOCAL_POSITION_NED, "
+                        "GLOBAL_POSITION_INT and ATTITUDE, Hz (default 10)")
     p.add_argument("--yaw-mode", choices=("hold", "ignore"), default="hold",
                    help="hold the scenario's yaw (0x09C7) or send velocity only (0x0DC7)")
     p.add_argument("--cmd-timeout", type=float, default=0.5, help="cmd age -> zero velocity, s")
@@ -768,7 +771,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             agent_id=args.id, swarm=scenario.swarm, url=args.mavlink, yaw_enu_rad=agent.yaw_rad,
             origin=(scenario.origin.lat_deg, scenario.origin.lon_deg, scenario.origin.alt_m),
             arm=args.arm, takeoff_alt_m=args.takeoff, signing_key=key, rate_hz=args.rate,
-            state_hz=args.state_hz,
+            state_hz=args.state_hz, telemetry_hz=args.telemetry_hz,
             yaw_mode=args.yaw_mode, cmd_timeout_s=args.cmd_timeout,
             failsafe_timeout_s=args.failsafe_timeout, failsafe_action=args.failsafe_action,
             heartbeat_timeout_s=args.heartbeat_timeout,

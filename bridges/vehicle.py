@@ -34,7 +34,11 @@ Time. Simulated time runs ``--speed`` times wall time; every MAVLink rate and ti
 above is in simulated seconds. Kinematics (velocity response, acceleration limit, wind)
 come from :mod:`swarm.sim`. Each vehicle also acts as its UAV's UWB tag: ``uwb`` samples
 (true ENU position plus the scenario's noise, dropouts and NLOS bias) at the scenario's
-UWB rate (simulated time) on ``swarm/<swarm>/<agent>/uwb``.
+UWB rate (simulated time) on ``swarm/<swarm>/<agent>/uwb``. The tags range in turn, as
+UWB tags sharing one channel do (Pozyx polls them one after another): tag k of n is
+sampled at phase k/(n·rate) of each period, not all at once (tags closer than
+``UWB_MIN_SLOT_S`` of wall time share the slot of the first of them). (All at once, every agent
+of a large swarm would wake in the same millisecond and queue for the CPU.)
 
 Robustness: every datagram is parsed on its own; malformed datagrams and packets with a
 bad or missing signature are counted and dropped, never acted on.
@@ -51,7 +55,7 @@ import contextlib
 import json
 import logging
 import math
-import select
+import selectors
 import signal
 import socket
 import struct
@@ -104,6 +108,10 @@ _STREAMABLE: Final[frozenset[int]] = frozenset(
         mavlink2.MAVLINK_MSG_ID_HOME_POSITION,
     }
 )
+
+
+#: Least wall time between two UWB slots (see the module docstring), s.
+UWB_MIN_SLOT_S = 0.002
 
 
 def vehicle_port(base_port: int, index: int) -> int:
@@ -614,8 +622,9 @@ class Fleet:
     ``run(stop)`` serves until ``stop`` is set: it waits on the sockets until the next
     physics tick (a deadline, so the tick rate does not drift), hands each datagram to its
     vehicle, integrates the motion of all vehicles with :func:`swarm.sim.vehicle_step`
-    and sends the due telemetry. ``uwb_sink(t_ns, pos_m, valid)`` receives each round of
-    UWB samples, stamped on the simulation's clock: ``t_ns`` is the epoch time at which
+    and sends the due telemetry. ``uwb_sink(index, t_ns, pos_m)`` receives each valid UWB
+    sample of vehicle ``index`` at its tag's slot (see the module docstring), stamped on
+    the simulation's clock: ``t_ns`` is the epoch time at which
     the simulation started plus the simulated time elapsed. At ``--speed 1`` that is the
     wall clock; at other speeds it is the clock the vehicles live on, so that agents, which
     take every duration from their samples' stamps (filter, acceleration limit, leader
@@ -677,10 +686,20 @@ class Fleet:
             self.close()
             raise
         self.ports = [s.getsockname()[1] for s in self.socks]
-        self._by_fd = {s.fileno(): (s, v) for s, v in zip(self.socks, self.vehicles, strict=True)}
         self._t0_mono = time.monotonic()
         self.t_sim_s = 0.0
-        self._uwb_next_s = 0.0
+        # UWB round: the noise of all tags is drawn at the round's start (one rng stream,
+        # as before the tags were staggered); tag k is sampled at its slot in the round
+        self._uwb_round_s = 0.0
+        self._uwb_next_round_s = 0.0
+        self._uwb_k = len(self.vehicles)  # next tag of the round; n = round done
+        self._uwb_offset_m = np.zeros((len(self.vehicles), 3))
+        self._uwb_valid = np.zeros(len(self.vehicles), dtype=bool)
+        # tags that share a slot: slots no closer than UWB_MIN_SLOT_S of wall time (16
+        # tags at 50 Hz: 8 slots of 2 tags, 2.5 ms apart; each slot is a wake-up here)
+        rate = float(scenario.noise.rate_hz)
+        self._uwb_group = max(1, math.ceil(
+            UWB_MIN_SLOT_S * self.speed * len(self.vehicles) * rate - 1e-9)) if rate > 0 else 1
         self._t0_epoch_ns = time.time_ns()
 
     def _trace(self, rec: dict[str, Any]) -> None:
@@ -749,15 +768,44 @@ class Fleet:
                 v.after_motion(t)
         self.t_sim_s = t_s
 
-    def _uwb(self, t_s: float) -> None:
+    def _uwb_slot_s(self) -> float | None:
+        """Simulated time of the next UWB tag slot (None: no UWB)."""
         rate = self.scenario.noise.rate_hz
-        if self.uwb_sink is None or not rate > 0 or t_s < self._uwb_next_s:
-            return
-        self._uwb_next_s = max(self._uwb_next_s + 1.0 / rate, t_s)
-        true_pos = np.array([v.pos_m for v in self.vehicles])
-        pos, valid = self.noise.sample(true_pos)
-        t_ns = self._t0_epoch_ns + round(t_s * 1e9)
-        self.uwb_sink(t_ns, np.asarray(pos), np.asarray(valid, dtype=bool))
+        n = len(self.vehicles)
+        if self.uwb_sink is None or not rate > 0 or n == 0:
+            return None
+        if self._uwb_k >= n:
+            return self._uwb_next_round_s
+        slot = self._uwb_k - self._uwb_k % self._uwb_group
+        return self._uwb_round_s + slot / (n * rate)
+
+    def _uwb(self, t_s: float) -> None:
+        """Send every tag sample whose slot is due by simulated time ``t_s``.
+
+        A tag between physics ticks is where its last tick's velocity takes it (at most
+        one tick, 10 ms of simulated time, of extrapolation).
+        """
+        rate = self.scenario.noise.rate_hz
+        n = len(self.vehicles)
+        while (slot_s := self._uwb_slot_s()) is not None and slot_s <= t_s:
+            if self._uwb_k >= n:
+                self._uwb_round_s = slot_s
+                # after a stall the next round starts now: late samples, not a burst
+                self._uwb_next_round_s = max(slot_s + 1.0 / rate, t_s)
+                true_pos = np.array([v.pos_m for v in self.vehicles])
+                pos, valid = self.noise.sample(true_pos)
+                self._uwb_offset_m = pos - true_pos
+                self._uwb_valid = np.asarray(valid, dtype=bool)
+                self._uwb_k = 0
+                continue
+            k = self._uwb_k
+            self._uwb_k += 1
+            if not self._uwb_valid[k]:
+                continue
+            v = self.vehicles[k]
+            pos_m = v.pos_m + v.vel_mps * (slot_s - self.t_sim_s) + self._uwb_offset_m[k]
+            assert self.uwb_sink is not None  # _uwb_slot_s is None without one
+            self.uwb_sink(k, self._t0_epoch_ns + round(slot_s * 1e9), pos_m)
 
     def run(self, stop: threading.Event, *, ready: Callable[[], None] | None = None) -> None:
         """Serve until ``stop`` is set (see the class docstring)."""
@@ -767,17 +815,32 @@ class Fleet:
         next_state = next_stats = self._t0_mono
         if ready is not None:
             ready()
-        fds = list(self._by_fd)
+        # one epoll set for the run, not a select() fd list rebuilt at each of the ~1000
+        # wake-ups/s (ticks, UWB slots, datagrams) of a 16-vehicle fleet
+        poller = selectors.DefaultSelector()
+        for sock, veh in zip(self.socks, self.vehicles, strict=True):
+            poller.register(sock, selectors.EVENT_READ, veh)
+        try:
+            self._serve(stop, poller, next_tick, next_state, next_stats)
+        finally:
+            poller.close()
+        for v in self.vehicles:
+            self._trace(v.stats())
+
+    def _serve(self, stop: threading.Event, poller: selectors.BaseSelector, next_tick: float,
+               next_state: float,
+               next_stats: float) -> None:
         while not stop.is_set():
             now = time.monotonic()
+            slot_s = self._uwb_slot_s()
+            if slot_s is not None and slot_s <= (now - self._t0_mono) * self.speed:
+                self._uwb((now - self._t0_mono) * self.speed)
+                continue
             if now < next_tick:
-                try:
-                    readable, _, _ = select.select(fds, [], [], next_tick - now)
-                except InterruptedError:
-                    continue
-                for fd in readable:
-                    sock, veh = self._by_fd[fd]
-                    self._drain(sock, veh)
+                wake = next_tick if slot_s is None else min(
+                    next_tick, self._t0_mono + slot_s / self.speed)
+                for key, _mask in poller.select(max(0.0, wake - now)):
+                    self._drain(key.fileobj, key.data)  # type: ignore[arg-type]
                 continue
             # deadline scheduling: the next tick is one period after this one, unless we
             # fell more than a period behind (then skip, do not burst)
@@ -802,8 +865,6 @@ class Fleet:
                 next_stats = now + 1.0
                 for v in self.vehicles:
                     self._trace(v.stats())
-        for v in self.vehicles:
-            self._trace(v.stats())
 
 
 # ---------------------------------------------------------------- CLI
@@ -878,13 +939,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             seqs = [0] * len(ids)
             err_m = float(scenario.noise.sigma_m)
 
-            def uwb_sink(t_ns: int, pos_m: np.ndarray, valid: np.ndarray) -> None:
-                for i, pub in enumerate(pubs):
-                    if not valid[i]:
-                        continue
-                    seqs[i] += 1
-                    pub.put(Uwb(agent=ids[i], t_ns=t_ns, seq=seqs[i],
-                                pos_m=tuple(float(c) for c in pos_m[i]), err_m=err_m))
+            def uwb_sink(i: int, t_ns: int, pos_m: np.ndarray) -> None:
+                seqs[i] += 1
+                pubs[i].put(Uwb(agent=ids[i], t_ns=t_ns, seq=seqs[i],
+                                pos_m=tuple(float(c) for c in pos_m), err_m=err_m))
 
         try:
             fleet = Fleet(scenario, params=params, base_port=args.base_port, host=args.host,

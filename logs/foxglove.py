@@ -227,7 +227,9 @@ def sector_shape(mount_rad: float, beta_rad: float, radius_m: float,
 
 
 def _points3(xy_m: np.ndarray, z_m: float) -> list[dict[str, float]]:
-    return [{"x": round(float(x), 3), "y": round(float(y), 3), "z": z_m} for x, y in xy_m]
+    # rounded in numpy: at 16 UAVs the scenes' outline points were a third of the
+    # recorder's Python time when rounded one float at a time
+    return [{"x": x, "y": y, "z": z_m} for x, y in np.round(xy_m, 3).tolist()]
 
 
 def _to_world(local_m: np.ndarray, pos_m: np.ndarray, theta_rad: float) -> np.ndarray:

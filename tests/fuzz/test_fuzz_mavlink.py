@@ -299,7 +299,7 @@ def _wait(cond: Any, what: str, timeout_s: float = WAIT_S) -> None:
 class _Rig:
     """A real Fleet (one simulated vehicle on UDP) and a real bridge streaming to it."""
 
-    def __init__(self) -> None:
+    def __init__(self, **bridge_cfg: Any) -> None:
         self.stop = threading.Event()
         self.fleet = Fleet(_one_vehicle_scenario(), params=VehicleParams(ekf_delay_s=0.0),
                            base_port=_free_udp_port(), tick_hz=100.0)
@@ -308,7 +308,8 @@ class _Rig:
         self.state_errors = 0
         cfg = BridgeConfig(agent_id="uav1", swarm="paper",
                            url=f"udpout:127.0.0.1:{self.fleet.ports[0]}", origin=ORIGIN,
-                           cmd_timeout_s=30.0, failsafe_timeout_s=30.0, heartbeat_timeout_s=10.0)
+                           cmd_timeout_s=30.0, failsafe_timeout_s=30.0, heartbeat_timeout_s=10.0,
+                           **bridge_cfg)
         self.bridge = MavlinkBridge(cfg, publish_state=self._publish)
         self.errors: list[BaseException] = []
         self.threads = [threading.Thread(target=self._run, args=(f,), name=n, daemon=True)
@@ -350,6 +351,21 @@ def rig() -> Iterator[_Rig]:
         yield r
     finally:
         r.close()
+
+
+def test_bridge_asks_the_autopilot_for_its_telemetry_rate() -> None:
+    """--telemetry-hz sets the position and attitude streams; the slow ones stay slower."""
+    r = _Rig(telemetry_hz=5.0)
+    try:
+        r.start()
+        _wait(lambda: R.MAVLINK_MSG_ID_SYS_STATUS in r.vehicle.streams, "the slow streams set")
+        streams = dict(r.vehicle.streams)
+    finally:
+        r.close()
+    for msg_id in (R.MAVLINK_MSG_ID_LOCAL_POSITION_NED, R.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+                   R.MAVLINK_MSG_ID_ATTITUDE):
+        assert streams[msg_id] == pytest.approx(0.2), msg_id  # s between messages
+    assert streams[R.MAVLINK_MSG_ID_SYS_STATUS] == pytest.approx(0.5)
 
 
 def _burst() -> list[bytes]:

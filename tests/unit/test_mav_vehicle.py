@@ -186,3 +186,69 @@ def test_signed_vehicle_rejects_unsigned_and_wrong_key() -> None:
     assert v.counters.rejected_signing == 2
     v.receive(b"\xfe\x05garbage", ADDR, 6.0, 0)
     assert v.counters.malformed == 1
+
+
+
+# ---- the UWB tags of the fleet range in turn
+
+
+@pytest.fixture
+def fleet16(tmp_path):
+    """A Fleet of 16 vehicles (UDP sockets bound on free ports) that records its UWB."""
+    from agents.launch import free_udp_base
+    from bridges.vehicle import Fleet
+    from swarm.config import load_scenario
+    from swarm.tools import scenario_new_main
+
+    path = tmp_path / "s16.toml"
+    assert scenario_new_main(["--agents", "16", "--out", str(path)]) == 0
+    scenario = load_scenario(path)
+    got: list[tuple[int, int, tuple[float, ...]]] = []
+    fleet = Fleet(scenario, params=VehicleParams(), base_port=free_udp_base(16),
+                  uwb_sink=lambda k, t_ns, pos: got.append((k, t_ns, tuple(pos))))
+    yield fleet, got
+    fleet.close()
+
+
+def test_uwb_tags_range_in_turn_two_per_slot(fleet16) -> None:
+    import numpy as np
+
+    fleet, got = fleet16
+    rate = fleet.scenario.noise.rate_hz
+    assert rate == 50.0 and fleet._uwb_group == 2  # 16 tags x 50 Hz: 1.25 ms < 2 ms apart
+    for v in fleet.vehicles:
+        v.vel_mps = np.array([1.0, 0.0, 0.0])
+    # 1 ms steps for 3 periods of 20 ms, as the run loop's wake-ups would be
+    for ms in range(60):
+        fleet._uwb(ms / 1000.0)
+    rounds: dict[int, list[tuple[int, int]]] = {}
+    for k, t_ns, _pos in got:
+        rel_ns = t_ns - fleet._t0_epoch_ns
+        rounds.setdefault(rel_ns // 20_000_000, []).append((k, rel_ns % 20_000_000))
+    assert sorted(rounds) == [0, 1, 2]
+    for samples in rounds.values():
+        assert [k for k, _ in samples] == list(range(16))  # each tag once, in turn
+        # tag k at phase (k - k % 2) / (16 * 50 Hz): 8 slots 2.5 ms apart
+        assert [off for _, off in samples] == [(k - k % 2) * 1_250_000 for k in range(16)]
+    # between ticks a tag is where its velocity takes it from the last tick (t_sim 0 here)
+    noise = fleet.scenario.noise.sigma_m
+    k, t_ns, pos = got[-1]
+    t_s = (t_ns - fleet._t0_epoch_ns) / 1e9
+    start = fleet.vehicles[k].pos_m
+    assert abs(pos[0] - (start[0] + t_s)) < 6 * noise + fleet.scenario.noise.nlos_bias_m + 1e-9
+
+
+def test_uwb_slots_widen_with_speed_and_hold_one_tag_of_few(fleet16) -> None:
+    from agents.launch import free_udp_base
+    from bridges.vehicle import Fleet
+    from swarm.config import load_scenario
+
+    for scenario, speed, want in ((fleet16[0].scenario, 2.0, 4), (load_scenario("paper"), 1.0, 1),
+                                  (load_scenario("paper"), 4.0, 2)):
+        n = len(scenario.agents)
+        fleet = Fleet(scenario, params=VehicleParams(), base_port=free_udp_base(n), speed=speed,
+                      uwb_sink=lambda *_: None)
+        try:
+            assert fleet._uwb_group == want, (n, speed)
+        finally:
+            fleet.close()

@@ -36,3 +36,4 @@ def test_vehicle_tick_keeps_10_ms_of_simulated_time_up_to_the_cap() -> None:
     assert vehicle_tick_hz(4.0) == 400.0
     assert vehicle_tick_hz(0.5) == 50.0
     assert vehicle_tick_hz(20.0) == VEHICLE_TICK_MAX_HZ
+
