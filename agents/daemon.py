@@ -21,9 +21,9 @@ no threads): every event carries the receiver's monotonic arrival time ``mono_ns
 the wall-clock time ``wall_ns`` to stamp outgoing messages with. :func:`run_agent` is the
 thin zenoh shell: one lock owns the core; an own sample, a state or a control is handled
 in the zenoh callback that brought it (no thread hand-over on the uwb -> cmd path);
-neighbour poses and watchers' commands are only timestamped and queued, and applied, in
-arrival order, before the next event; a timer thread sends the hold commands, status,
-the collision gate's subscriptions and the resume file.
+neighbour poses and watchers' commands are only timestamped, decoded and queued in
+theirs, and applied, in arrival order, before the next event; a timer thread sends the
+hold commands, status, the collision gate's subscriptions and the resume file.
 
 Rules the core implements (documented here once; tests in tests/unit/test_daemon_logic.py):
 
@@ -445,7 +445,7 @@ class AgentCore:
             out_reason = f"{out_reason}; {reason}"  # say what would hold it once started
         self._last_mode, self._last_reason = mode, out_reason
 
-        ux, uy = float(result.cmd_mps[0]), float(result.cmd_mps[1])
+        ux, uy = float(result.cmd_xy[0]), float(result.cmd_xy[1])
         cmd = VelocityCmd(
             agent=cfg.agent_id,
             t_ns=wall_ns,
@@ -459,7 +459,7 @@ class AgentCore:
             ref_t0_ns=self.start_t0_ns,
         )
         self._seq.cmd += 1
-        fp, fv = result.filtered_pos_m, result.vel_est_mps
+        fp, fv = result.filtered_xy, result.vel_est_xy
         pose = Pose(
             agent=cfg.agent_id,
             t_ns=wall_ns,
@@ -988,8 +988,9 @@ def run_agent(
 
         return cb
 
-    # Neighbour poses come raw and the lock holder decodes them (in arrival order, invalid
-    # ones counted on their key): their zenoh callback only timestamps and hands over.
+    # Neighbour poses come raw: their zenoh callback timestamps and decodes them and hands
+    # them over; the lock holder applies them (in arrival order, invalid ones counted on
+    # their key).
     pose_keys = frozenset(keys.agent_key(sw, j, "pose") for j in cfg.subscribed_ids)
     # The watchers' commands (their mode: see CoreConfig.watchers) take the same path.
     watch_keys = frozenset(keys.agent_key(sw, w, "cmd") for w in cfg.watchers)
@@ -1003,8 +1004,18 @@ def run_agent(
     next_gate = [0]
 
     def enqueue_pose(key: str, payload: bytes) -> None:
-        if key in pose_keys or key in watch_keys:
-            poses.put((key, payload, mono()))
+        # decoded here, on the subscriber's thread: off the lock and the uwb -> cmd path
+        arrival_ns = mono()
+        if key in pose_keys:
+            cls: type[Any] = Pose
+        elif key in watch_keys:
+            cls = VelocityCmd
+        else:
+            return
+        try:
+            poses.put((key, decode(cls, payload), arrival_ns))
+        except MessageError as exc:  # counted by the lock holder, in arrival order
+            poses.put((key, exc, arrival_ns))
 
     def apply_poses(upto_ns: int) -> None:
         while True:
@@ -1013,14 +1024,12 @@ def run_agent(
             except queue.Empty:
                 break
         while pending and pending[0][2] <= upto_ns:
-            key, payload, arrival_ns = pending.popleft()
+            key, msg, arrival_ns = pending.popleft()
             is_pose = key in pose_keys
             what = "pose" if is_pose else "cmd"
-            try:
-                msg = decode(Pose if is_pose else VelocityCmd, payload)
-            except MessageError as exc:  # counted on its key, as the bus counts the others
+            if isinstance(msg, MessageError):  # counted on its key, as the bus counts others
                 core.count_invalid(key)
-                errors.warning(key, "%s: invalid %s dropped: %s", key, what, exc)
+                errors.warning(key, "%s: invalid %s dropped: %s", key, what, msg)
                 continue
             try:
                 if is_pose:

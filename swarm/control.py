@@ -46,6 +46,7 @@ import itertools
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from typing import NamedTuple
 
 import numpy as np
@@ -947,7 +948,7 @@ class OutEdge:
         return 2.0 * gamma
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True)
 class StepResult:
     """One control step's output and diagnostics (k = number of out-edges).
 
@@ -958,20 +959,57 @@ class StepResult:
     engaged; saturated: speed or acceleration limit engaged. Link diagnostics are
     computed from the filtered own position and the given neighbour positions; they are
     NaN/False for a target with no position.
+
+    The step keeps plain floats (``cmd_xy``, ``filtered_xy``, ``vel_est_xy`` and the
+    per-edge lists); the arrays are built on first access. The agent reads the floats
+    for its cmd and pose and the arrays only for its ~5 Hz status, so the seven array
+    constructions are off the uwb -> cmd path (~25 us there, in situ, of ~250).
     """
 
-    cmd_mps: np.ndarray
+    cmd_xy: tuple[float, float]
     mode: str
     reason: str
-    filtered_pos_m: np.ndarray
-    vel_est_mps: np.ndarray
-    margins_m: np.ndarray
-    inside_sector: np.ndarray
-    inside_approx: np.ndarray
-    energy: np.ndarray
-    in_collision: np.ndarray
+    filtered_xy: tuple[float, float]
+    vel_est_xy: tuple[float, float]
+    margins: list[list[float]]
+    inside: list[bool]
+    inside_s_tilde: list[bool]
+    energies: list[float]
+    collisions: list[bool]
     clamped: bool
     saturated: bool
+
+    @cached_property
+    def cmd_mps(self) -> np.ndarray:
+        return np.array(self.cmd_xy)
+
+    @cached_property
+    def filtered_pos_m(self) -> np.ndarray:
+        return np.array(self.filtered_xy)
+
+    @cached_property
+    def vel_est_mps(self) -> np.ndarray:
+        return np.array(self.vel_est_xy)
+
+    @cached_property
+    def margins_m(self) -> np.ndarray:
+        return np.array(self.margins, dtype=float).reshape(len(self.margins), 4)
+
+    @cached_property
+    def inside_sector(self) -> np.ndarray:
+        return np.array(self.inside, dtype=bool)
+
+    @cached_property
+    def inside_approx(self) -> np.ndarray:
+        return np.array(self.inside_s_tilde, dtype=bool)
+
+    @cached_property
+    def energy(self) -> np.ndarray:
+        return np.array(self.energies, dtype=float)
+
+    @cached_property
+    def in_collision(self) -> np.ndarray:
+        return np.array(self.collisions, dtype=bool)
 
 
 class AgentController:
@@ -1213,16 +1251,16 @@ class AgentController:
             ox = oy = 0.0
         self._ux, self._uy = ox, oy
         return StepResult(
-            cmd_mps=np.array([ox, oy]),
+            cmd_xy=(ox, oy),
             mode=mode,
             reason=reason,
-            filtered_pos_m=np.array([px, py]),
-            vel_est_mps=np.array([self._vx, self._vy]),
-            margins_m=np.array(margins).reshape(k, 4),
-            inside_sector=np.array(ins, dtype=bool),
-            inside_approx=np.array(ina, dtype=bool),
-            energy=np.array(energy),
-            in_collision=np.array(incol, dtype=bool),
+            filtered_xy=(px, py),
+            vel_est_xy=(self._vx, self._vy),
+            margins=margins,
+            inside=ins,
+            inside_s_tilde=ina,
+            energies=energy,
+            collisions=incol,
             clamped=clamped,
             saturated=saturated,
         )
