@@ -47,7 +47,7 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from functools import cached_property
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -948,6 +948,16 @@ class OutEdge:
         return 2.0 * gamma
 
 
+def _array_of(name: str, dtype: type = float, cols: int | None = None) -> Any:
+    """A cached property: the plain field ``name`` as an array ((n, cols) if cols)."""
+
+    def get(self: Any) -> np.ndarray:
+        a = np.array(getattr(self, name), dtype=dtype)
+        return a.reshape(len(a), cols) if cols is not None else a
+
+    return cached_property(get)
+
+
 @dataclass(frozen=True)
 class StepResult:
     """One control step's output and diagnostics (k = number of out-edges).
@@ -979,37 +989,14 @@ class StepResult:
     clamped: bool
     saturated: bool
 
-    @cached_property
-    def cmd_mps(self) -> np.ndarray:
-        return np.array(self.cmd_xy)
-
-    @cached_property
-    def filtered_pos_m(self) -> np.ndarray:
-        return np.array(self.filtered_xy)
-
-    @cached_property
-    def vel_est_mps(self) -> np.ndarray:
-        return np.array(self.vel_est_xy)
-
-    @cached_property
-    def margins_m(self) -> np.ndarray:
-        return np.array(self.margins, dtype=float).reshape(len(self.margins), 4)
-
-    @cached_property
-    def inside_sector(self) -> np.ndarray:
-        return np.array(self.inside, dtype=bool)
-
-    @cached_property
-    def inside_approx(self) -> np.ndarray:
-        return np.array(self.inside_s_tilde, dtype=bool)
-
-    @cached_property
-    def energy(self) -> np.ndarray:
-        return np.array(self.energies, dtype=float)
-
-    @cached_property
-    def in_collision(self) -> np.ndarray:
-        return np.array(self.collisions, dtype=bool)
+    cmd_mps = _array_of("cmd_xy")
+    filtered_pos_m = _array_of("filtered_xy")
+    vel_est_mps = _array_of("vel_est_xy")
+    margins_m = _array_of("margins", cols=4)
+    inside_sector = _array_of("inside", bool)
+    inside_approx = _array_of("inside_s_tilde", bool)
+    energy = _array_of("energies")
+    in_collision = _array_of("collisions", bool)
 
 
 class AgentController:
