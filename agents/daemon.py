@@ -522,9 +522,10 @@ class AgentCore:
     def status_due(self, mono_ns: int) -> bool:
         return mono_ns >= self._next_status_mono_ns
 
-    def next_deadline_ns(self, mono_ns: int) -> int:
-        """Monotonic time of the next timer event (hold cmd or status)."""
-        nxt = self._next_status_mono_ns
+    def next_deadline_ns(self, mono_ns: int, status_grace_ns: int = 0) -> int:
+        """Monotonic time of the next timer event (hold cmd, or status ``status_grace_ns``
+        after it is due)."""
+        nxt = self._next_status_mono_ns + status_grace_ns
         if self.own_stale(mono_ns) or self._last_own_mono_ns is None:
             nxt = min(nxt, self._next_hold_mono_ns)
         else:
@@ -819,6 +820,10 @@ def gate_for(scenario: Any, candidates: Sequence[str], stale_s: float) -> Collis
 
 # --------------------------------------------------------------------- the zenoh shell
 
+#: How late the timer thread lets the status be before it sends it itself, ns: while
+#: own samples arrive (50 Hz) the step after the due time sends it.
+STATUS_GRACE_NS = 50_000_000
+
 #: How often the worker re-decides which candidates' poses it subscribes, ns.
 GATE_PERIOD_NS = 50_000_000
 
@@ -975,6 +980,10 @@ def run_agent(
             if out is not None:
                 pub_cmd.put(out.cmd)  # the command first: it is what is waited on
                 pub_pose.put(out.pose)
+                # The status goes out right after a step, in the quiet time before the next
+                # sample, not from the timer thread when a sample may be waiting for the lock.
+                if core.status_due(arrival_ns):
+                    publish_status()
         except Exception as exc:
             core.count_invalid(key)
             errors.warning(key, "%s: dropped an event that failed: %r", key, exc)
@@ -1114,11 +1123,12 @@ def run_agent(
                 cmd = core.tick(now, time.time_ns())
                 if cmd is not None:
                     pub_cmd.put(cmd)
-                if core.status_due(now):
+                # steps publish the status (see handle); without steps, the timer does
+                if core.status_due(now - STATUS_GRACE_NS):
                     publish_status()
             except Exception as exc:
                 errors.warning("timer", "timer step failed: %r", exc)
-            nxt = core.next_deadline_ns(now)
+            nxt = core.next_deadline_ns(now, STATUS_GRACE_NS)
             if gate is not None:
                 nxt = min(nxt, next_gate[0])
             return nxt
