@@ -688,8 +688,8 @@ class Fleet:
         self.ports = [s.getsockname()[1] for s in self.socks]
         self._t0_mono = time.monotonic()
         self.t_sim_s = 0.0
-        # UWB round: the noise of all tags is drawn at the round's start (one rng stream,
-        # as before the tags were staggered); tag k is sampled at its slot in the round
+        # UWB round: the noise of all tags is drawn at the round's start, so a seed gives
+        # the same noise sequence whatever the slot timing; tag k is sampled at its slot
         self._uwb_round_s = 0.0
         self._uwb_next_round_s = 0.0
         self._uwb_k = len(self.vehicles)  # next tag of the round; n = round done
@@ -783,7 +783,7 @@ class Fleet:
         """Send every tag sample whose slot is due by simulated time ``t_s``.
 
         A tag between physics ticks is where its last tick's velocity takes it (at most
-        one tick, 10 ms of simulated time, of extrapolation).
+        one tick of extrapolation: 10 ms of simulated time as ``swarm up`` runs the fleet).
         """
         rate = self.scenario.noise.rate_hz
         n = len(self.vehicles)
@@ -828,8 +828,8 @@ class Fleet:
             self._trace(v.stats())
 
     def _serve(self, stop: threading.Event, poller: selectors.BaseSelector, next_tick: float,
-               next_state: float,
-               next_stats: float) -> None:
+               next_state: float, next_stats: float) -> None:
+        """The run loop: UWB slots, datagrams and physics ticks, each at its deadline."""
         while not stop.is_set():
             now = time.monotonic()
             slot_s = self._uwb_slot_s()
