@@ -346,6 +346,10 @@ def test_cmds_equal_the_controller_for_the_same_inputs(swarm: Swarm) -> None:
         assert st.mode == "track" and st.hold_reason == "", st
         assert st.yaw_mismatch == (a == "uav1")
         assert 35.0 < st.loop_hz < 65.0, st
+        # ~5 Hz, sent by the first step after it is due (the timer thread only fills in,
+        # STATUS_GRACE_NS late, without steps)
+        gaps_s = np.diff([m.t_ns for m in swarm.rx.status[a]]) / 1e9
+        assert 0.18 < float(np.median(gaps_s)) < 0.235, gaps_s  # timer alone: 0.25 s
         targets = [SCENARIO.agents[j].id for i, j in SCENARIO.edges if IDS[i] == a]
         assert [lk.target for lk in st.links] == targets
         assert all(lk.inside_sector and lk.inside_approx for lk in st.links), st.links
