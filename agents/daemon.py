@@ -740,13 +740,13 @@ class CollisionGate:
     pose of one that cannot get within R_c changes no command (the controller skips
     those; replay rebuilds each step from ``nbr_seq``). The coarse positions that decide
     it come from the candidates' ``VehicleState.scenario_pos_m`` (their bridges publish
-    it at 5-10 Hz, 5-10x fewer samples than the 50 Hz poses), read from a mailbox. A
-    candidate is *far* when its latest state is at most ``max_age_ns`` old and, on it, the
-    distance to this agent's own latest raw position exceeds ``enter_m``; it stays far until
-    that distance falls to ``enter_m`` or below (then it is needed again at once), and once
-    near it becomes far again only beyond ``leave_m`` (hysteresis, fewer re-subscriptions).
-    Without a fresh state or a position (none yet, too old, ``scenario_pos_m`` None) a
-    candidate is needed: the gate only ever removes candidates it knows to be far.
+    it at 10 Hz, 5x fewer samples than the 50 Hz poses). A candidate is *far* when its
+    latest state is at most ``max_age_ns`` old and, on it, the distance to this agent's
+    own latest raw position exceeds ``enter_m``; it stays far until that distance falls
+    to ``enter_m`` or below (then it is needed again at once), and once near it becomes
+    far again only beyond ``leave_m`` (hysteresis, fewer re-subscriptions). Without a fresh state or
+    a position (none yet, too old, ``scenario_pos_m`` None) a candidate is needed: the
+    gate only ever removes candidates it knows to be far.
 
     :func:`gate_for` sizes ``enter_m`` so that a candidate seen just outside it on a state
     ``max_age_ns`` old cannot reach R_c before its first pose arrives after subscribing.
@@ -802,28 +802,23 @@ def gate_for(scenario: Any, candidates: Sequence[str], stale_s: float) -> Collis
     """The :class:`CollisionGate` of ``scenario`` for the given candidates.
 
     States count for gating while at most ``0.6 * stale_s`` old (wall s: the launcher
-    scales ``stale_s`` by 1/speed). Within that time, plus TIMER_MAX_WAIT_S by which a
-    state's recorded arrival may be late (the timer thread drains them), plus 0.1 s to
-    subscribe and get a first pose, two agents close in by at most 2·v·t with v = the
-    larger of the followers' and the leader's speed limits plus 1 m/s (wind, overshoot),
-    scaled to wall time through the same factor as stale_s; 1 m more covers the UWB/GPS
-    difference and the state's own age. enter = R_c + that; leave = enter + 1 m.
+    scales ``stale_s`` by 1/speed). Within that time plus 0.1 s to subscribe and get a
+    first pose, two agents close in by at most 2·v·t with v = the larger of the
+    followers' and the leader's speed limits plus 1 m/s (wind, overshoot), scaled to wall
+    time through the same factor as stale_s; 1 m more covers the UWB/GPS difference and
+    the state's own age. enter = R_c + that; leave = enter + 1 m.
     """
     lim = scenario.limits
     v_mps = max(lim.v_max_mps, lim.leader_v_max_mps or 0.0) + 1.0
     # wall -> simulated time factor (never below 1: a longer --stale must not shrink it)
     speed = max(1.0, scenario.safety.stale_s / stale_s)
     age_s = 0.6 * stale_s
-    enter = scenario.collision.r_c_m + 2.0 * v_mps * speed * (age_s + TIMER_MAX_WAIT_S + 0.1) + 1.0
+    enter = scenario.collision.r_c_m + 2.0 * v_mps * speed * (age_s + 0.1) + 1.0
     return CollisionGate(candidates, enter_m=enter, leave_m=enter + 1.0,
                          max_age_ns=round(age_s * 1e9))
 
 
 # --------------------------------------------------------------------- the zenoh shell
-
-#: The timer thread's longest sleep, s: it drains the candidates' states at least this
-#: often, so a state's recorded arrival is at most this late (see gate_for).
-TIMER_MAX_WAIT_S = 0.05
 
 #: How late the timer thread lets the status be before it sends it itself, ns: while
 #: own samples arrive (50 Hz) the step after the due time sends it.
@@ -1014,6 +1009,7 @@ def run_agent(
     gated_ids = [j for j in cfg.collision_ids
                  if j not in cfg.out_targets and j not in cfg.attraction_ids]
     gate = gate_for(scenario, gated_ids, cfg.stale_s) if gated_ids else None
+    gate_q: queue.SimpleQueue[Any] = queue.SimpleQueue()
     next_gate = [0]
 
     def enqueue_pose(key: str, payload: bytes) -> None:
@@ -1070,14 +1066,15 @@ def run_agent(
         if gate is None:
             subs.append(bus.subscribe(own_state_key, VehicleState, on_own_state))
         else:
-            # The own state wakes the agent; the candidates' states only feed the gate, so
-            # zenoh holds them in a mailbox that the timer thread drains (at 16 UAVs, 80
-            # callbacks/s per agent were ~10 % of the machine's CPU).
-            subs.append(bus.subscribe(own_state_key, VehicleState, on_own_state))
             state_agents = {keys.agent_key(sw, j, "state"): j for j in gate.candidates}
-            states_box = bus.mailbox(keys.kind_glob(sw, "state"), VehicleState,
-                                     capacity=max(64, 16 * len(state_agents)))
-            subs.append(states_box)
+
+            def on_any_state(key: str, msg: VehicleState) -> None:
+                if key == own_state_key:
+                    on_own_state(key, msg)
+                elif key in state_agents:  # gating data only: no wake-up
+                    gate_q.put((state_agents[key], msg.scenario_pos_m, mono()))
+
+            subs.append(bus.subscribe(keys.kind_glob(sw, "state"), VehicleState, on_any_state))
         if position_source == "uwb":
             subs.append(bus.subscribe(keys.agent_key(sw, agent_id, "uwb"), Uwb, enqueue("uwb")))
         # poses of the out-neighbours (and attraction targets) always; of the collision
@@ -1094,6 +1091,12 @@ def run_agent(
             wait for a running callback, which may be waiting for the lock)."""
             assert gate is not None
             with lock:
+                while True:
+                    try:
+                        j, pos_m, t_ns = gate_q.get_nowait()
+                    except queue.Empty:
+                        break
+                    gate.on_state(j, pos_m, t_ns)
                 needed = gate.needed(now_ns)
             for j in needed - gated.keys():
                 gated[j] = bus.subscribe_raw(keys.agent_key(sw, j, "pose"), enqueue_pose)
@@ -1115,10 +1118,6 @@ def run_agent(
 
         def timers(now: int) -> int:
             """The timer events due at ``now`` (lock held); returns the next deadline."""
-            if gate is not None:  # stamped now: at most TIMER_MAX_WAIT_S after arrival
-                for key, st in states_box.drain():
-                    if key in state_agents:
-                        gate.on_state(state_agents[key], st.scenario_pos_m, now)
             apply_poses(now)
             try:
                 cmd = core.tick(now, time.time_ns())
@@ -1155,7 +1154,7 @@ def run_agent(
                         resume.save(t0, time.time_ns())
                     except OSError as exc:  # a full disk must not stop the control loop
                         errors.warning("resume", "resume file %s: %s", resume.path, exc)
-                timer_stop.wait(min(TIMER_MAX_WAIT_S, max(0.0, (deadline - mono()) / 1e9)))
+                timer_stop.wait(min(0.05, max(0.0, (deadline - mono()) / 1e9)))
             # Shutdown: a final zero command and a status the ground can see.
             with lock:
                 closed[0] = True

@@ -65,7 +65,6 @@ __all__ = [
     "BusError",
     "BusOptions",
     "LivelinessToken",
-    "Mailbox",
     "Publisher",
     "Subscription",
     "add_bus_arguments",
@@ -336,40 +335,6 @@ class Subscription(_Declared):
         self.key_expr = key_expr
 
 
-class Mailbox(Subscription):
-    """A subscriber that keeps the latest ``capacity`` samples for :meth:`drain`.
-
-    No callback and no thread per sample: zenoh holds the samples (dropping the oldest
-    when full) until the owner drains them at its own pace. For data read periodically,
-    where waking a Python thread for each of many samples costs more than the data is
-    worth (every agent's collision gate reads every other agent's state).
-    """
-
-    def __init__(self, bus: Bus, key_expr: str, inner: Any,
-                 msg_type: type[msgspec.Struct]) -> None:
-        super().__init__(bus, key_expr, inner)
-        self._type = msg_type
-
-    def drain(self) -> list[tuple[str, Any]]:
-        """(key, message) of the samples held, oldest first; invalid payloads are counted
-        per key (:meth:`Bus.invalid_counts`) and left out, as a subscriber would."""
-        out: list[tuple[str, Any]] = []
-        while True:
-            try:
-                sample = self._inner.try_recv()
-            except zenoh.ZError:  # undeclared or session closed: nothing more to read
-                return out
-            if sample is None:
-                return out
-            if sample.kind != zenoh.SampleKind.PUT:
-                continue
-            key = str(sample.key_expr)
-            try:
-                out.append((key, decode(self._type, sample.payload.to_bytes())))
-            except MessageError as err:
-                self._bus._count_invalid(key, err)
-
-
 class LivelinessToken(_Declared):
     """A liveliness token: alive for others while declared and the session is open.
 
@@ -610,26 +575,6 @@ class Bus:
                 self._count_callback_error(key)
 
         return self._declare_subscriber(key_expr, on_sample)
-
-    def mailbox(self, key_expr: str, msg_type: type[msgspec.Struct], *,
-                capacity: int) -> Mailbox:
-        """Subscribe to ``key_expr`` into a :class:`Mailbox` of the latest ``capacity``
-        samples (``capacity`` >= 1), decoded as ``msg_type`` when drained.
-
-        Raises:
-            BusError: zenoh refused the subscriber.
-        """
-        if capacity < 1:
-            raise ValueError(f"mailbox capacity must be >= 1, got {capacity}")
-        self._check_open(f"mailbox on {key_expr}")
-        try:
-            inner = self._session.declare_subscriber(key_expr,
-                                                     zenoh.handlers.RingChannel(capacity))
-        except zenoh.ZError as err:
-            raise BusError(f"cannot subscribe to {key_expr!r}: {_reason(err)}") from err
-        box = Mailbox(self, key_expr, inner, msg_type)
-        self._track(box)
-        return box
 
     def _declare_subscriber(self, key_expr: str, on_sample: Callable[[Any], None]) -> Subscription:
         self._check_open(f"subscriber on {key_expr}")

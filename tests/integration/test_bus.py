@@ -410,39 +410,3 @@ def test_wait_settled_returns_once_gossip_has_connected_a_joiner_to_the_mesh(
             assert inbox.get(timeout=WAIT_S)[1].seq == 0
         with pytest.raises(BusError, match="closed"):
             c.wait_settled()
-
-
-def _state(agent: str, seq: int) -> VehicleState:
-    return VehicleState(
-        agent=agent, t_ns=7 + seq, seq=seq, autopilot="px4", mode="OFFBOARD", armed=True,
-        local_pos_m=None, local_vel_mps=None, yaw_rad=None, lat_deg=None, lon_deg=None,
-        alt_m=None, scenario_pos_m=(float(seq), 0.0, 5.0), heartbeat_age_s=0.2,
-        battery_v=None, battery_pct=None, link_lost=0, link_received=3, rejected_signing=0,
-        malformed=0, watchdog="ok")
-
-
-def test_mailbox_holds_the_latest_samples_until_drained(pair: tuple[Bus, Bus]) -> None:
-    a, b = pair
-    box = b.mailbox(keys.kind_glob(SWARM, "state"), VehicleState, capacity=4)
-    _sync(a, b)
-    k1, k2 = keys.agent_key(SWARM, "uav1", "state"), keys.agent_key(SWARM, "uav2", "state")
-    a.put(k1, _state("uav1", 0))
-    a.put_raw(k2, b'{"not": "a state"}')  # counted on its key, left out
-    a.put(k2, _state("uav2", 1))
-    got: list[tuple[str, VehicleState]] = []
-    deadline = time.monotonic() + WAIT_S
-    while len(got) < 2 and time.monotonic() < deadline:
-        got += box.drain()
-        time.sleep(0.01)
-    assert got == [(k1, _state("uav1", 0)), (k2, _state("uav2", 1))]
-    assert b.invalid_counts() == {k2: 1}
-    assert box.drain() == []
-    # full: the oldest go, the latest 4 stay
-    for seq in range(10):
-        a.put(k1, _state("uav1", seq))
-    _sync(a, b)  # the probe follows the puts on the same link, so they have all arrived
-    assert [m.seq for _k, m in box.drain()] == [6, 7, 8, 9]
-    box.undeclare()
-    assert box.drain() == []  # nothing more, no error
-    with pytest.raises(ValueError, match="capacity"):
-        b.mailbox(k1, VehicleState, capacity=0)
