@@ -698,8 +698,11 @@ class Fleet:
         # tags that share a slot: slots no closer than UWB_MIN_SLOT_S of wall time (16
         # tags at 50 Hz: 8 slots of 2 tags, 2.5 ms apart; each slot is a wake-up here)
         rate = float(scenario.noise.rate_hz)
-        self._uwb_group = max(1, math.ceil(
-            UWB_MIN_SLOT_S * self.speed * len(self.vehicles) * rate - 1e-9)) if rate > 0 else 1
+        n = len(self.vehicles)
+        self._uwb_on = uwb_sink is not None and rate > 0 and n > 0
+        self._uwb_period_s = 1.0 / rate if rate > 0 else math.inf
+        self._uwb_slot_dt_s = self._uwb_period_s / max(n, 1)  # between tag k and k + 1
+        self._uwb_group = max(1, math.ceil(UWB_MIN_SLOT_S * self.speed * n * rate - 1e-9))
         self._t0_epoch_ns = time.time_ns()
 
     def _trace(self, rec: dict[str, Any]) -> None:
@@ -770,14 +773,12 @@ class Fleet:
 
     def _uwb_slot_s(self) -> float | None:
         """Simulated time of the next UWB tag slot (None: no UWB)."""
-        rate = self.scenario.noise.rate_hz
-        n = len(self.vehicles)
-        if self.uwb_sink is None or not rate > 0 or n == 0:
+        if not self._uwb_on:
             return None
-        if self._uwb_k >= n:
+        if self._uwb_k >= len(self.vehicles):
             return self._uwb_next_round_s
         slot = self._uwb_k - self._uwb_k % self._uwb_group
-        return self._uwb_round_s + slot / (n * rate)
+        return self._uwb_round_s + slot * self._uwb_slot_dt_s
 
     def _uwb(self, t_s: float) -> None:
         """Send every tag sample whose slot is due by simulated time ``t_s``.
@@ -785,13 +786,12 @@ class Fleet:
         A tag between physics ticks is where its last tick's velocity takes it (at most
         one tick of extrapolation: 10 ms of simulated time as ``swarm up`` runs the fleet).
         """
-        rate = self.scenario.noise.rate_hz
         n = len(self.vehicles)
         while (slot_s := self._uwb_slot_s()) is not None and slot_s <= t_s:
             if self._uwb_k >= n:
                 self._uwb_round_s = slot_s
                 # after a stall the next round starts now: late samples, not a burst
-                self._uwb_next_round_s = max(slot_s + 1.0 / rate, t_s)
+                self._uwb_next_round_s = max(slot_s + self._uwb_period_s, t_s)
                 true_pos = np.array([v.pos_m for v in self.vehicles])
                 pos, valid = self.noise.sample(true_pos)
                 self._uwb_offset_m = pos - true_pos
@@ -811,8 +811,6 @@ class Fleet:
         """Serve until ``stop`` is set (see the class docstring)."""
         self._t0_mono = time.monotonic()
         self._t0_epoch_ns = time.time_ns()
-        next_tick = self._t0_mono
-        next_state = next_stats = self._t0_mono
         if ready is not None:
             ready()
         # one epoll set for the run, not a select() fd list rebuilt at each of the ~1000
@@ -821,15 +819,15 @@ class Fleet:
         for sock, veh in zip(self.socks, self.vehicles, strict=True):
             poller.register(sock, selectors.EVENT_READ, veh)
         try:
-            self._serve(stop, poller, next_tick, next_state, next_stats)
+            self._serve(stop, poller)
         finally:
             poller.close()
         for v in self.vehicles:
             self._trace(v.stats())
 
-    def _serve(self, stop: threading.Event, poller: selectors.BaseSelector, next_tick: float,
-               next_state: float, next_stats: float) -> None:
+    def _serve(self, stop: threading.Event, poller: selectors.BaseSelector) -> None:
         """The run loop: UWB slots, datagrams and physics ticks, each at its deadline."""
+        next_tick = next_state = next_stats = self._t0_mono
         while not stop.is_set():
             now = time.monotonic()
             slot_s = self._uwb_slot_s()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from agents.launch import VEHICLE_TICK_MAX_HZ, vehicle_tick_hz
+
 
 def _bridge_argvs(scenario: str, tmp_path, **cfg):
     import io
@@ -26,3 +28,10 @@ def test_large_swarms_get_telemetry_at_the_state_rate(tmp_path) -> None:
         assert (_flag(argv, "--telemetry-hz"), _flag(argv, "--state-hz")) == (5.0, 10.0)
     for argv in _bridge_argvs("paper", tmp_path).values():
         assert (_flag(argv, "--telemetry-hz"), _flag(argv, "--state-hz")) == (None, 10.0)
+
+
+def test_vehicle_tick_keeps_10_ms_of_simulated_time_up_to_the_cap() -> None:
+    assert vehicle_tick_hz(1.0) == 100.0
+    assert vehicle_tick_hz(4.0) == 400.0
+    assert vehicle_tick_hz(0.5) == 50.0
+    assert vehicle_tick_hz(20.0) == VEHICLE_TICK_MAX_HZ

@@ -188,7 +188,6 @@ def test_signed_vehicle_rejects_unsigned_and_wrong_key() -> None:
     assert v.counters.malformed == 1
 
 
-
 # ---- the UWB tags of the fleet range in turn
 
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 
-from agents.launch import VEHICLE_TICK_MAX_HZ, vehicle_tick_hz
 from agents.soak import RssSampler, rss_kib
 
 
@@ -29,11 +28,3 @@ def test_growth_is_from_the_first_sample_after_warmup_to_the_last() -> None:
     # too short for the warm-up: the growth is from its first sample
     assert abs(out["recorder[11]"]["growth"] - 1_000 / 55_000) < 1e-12
     assert "launcher[1]" not in out
-
-
-def test_vehicle_tick_keeps_10_ms_of_simulated_time_up_to_the_cap() -> None:
-    assert vehicle_tick_hz(1.0) == 100.0
-    assert vehicle_tick_hz(4.0) == 400.0
-    assert vehicle_tick_hz(0.5) == 50.0
-    assert vehicle_tick_hz(20.0) == VEHICLE_TICK_MAX_HZ
-
