@@ -27,8 +27,9 @@ hold commands, status, the collision gate's subscriptions and the resume file.
 
 Rules the core implements (documented here once; tests in tests/unit/test_daemon_logic.py):
 
-- **One step per own sample.** Each own position sample (``Uwb.pos_m`` or
-  ``VehicleState.scenario_pos_m``) runs exactly one ``AgentController.step`` with the
+- **One step per own sample.** Each own position sample (``Uwb.pos_m``, or
+  ``VehicleState.scenario_pos_m`` with a new ``pos_t_ns``, which is then the sample's
+  time) runs exactly one ``AgentController.step`` with the
   latest fresh neighbour poses, then a ``cmd`` (``src_t_ns`` = the sample's ``t_ns``,
   ``nbr_seq`` = seq of each neighbour pose used) and a ``pose`` (``src_t_ns`` likewise)
   are published, the ``cmd`` first. A sample whose ``t_ns`` is not newer than the last
@@ -63,6 +64,12 @@ Rules the core implements (documented here once; tests in tests/unit/test_daemon
   t0_ns) / 1e9`` with both from the samples' own clock. ``t0_ns`` is the ``src_t_ns`` of
   the agent's first ``cmd`` with ``mode != "idle"`` and ``src_t_ns != 0`` (after start a
   stepped cmd is never idle); it is also reported in the log line at start.
+- **Start gate.** After ``start`` an agent begins tracking only once its yaw is within
+  ``safety.yaw_tolerance_rad`` of the scenario's and every out-target is inside s̃ (by
+  the previous step's margins); until then it holds with reason ``start gate: ...``
+  naming what is off. The gate opens once and stays open (a link that breaks in
+  flight is the barrier's to recover, not a reason to stop). The leader's reference
+  origin is the first sample stepped with the gate open.
 - **Yaw.** Sectors turn with the yaw in the latest own ``VehicleState`` that reports one
   (``yaw_rad`` not None), else with the scenario's. When a reported yaw was used, the
   step's ``cmd.nbr_seq`` also holds this agent's own id -> the seq of that VehicleState
@@ -205,6 +212,7 @@ class StepOutput:
 @dataclass
 class _Nbr:
     pos_m: tuple[float, float]
+    vel_mps: tuple[float, float]
     seq: int
     arrival_mono_ns: int
 
@@ -259,6 +267,8 @@ class AgentCore:
     _last_reason: str = ""
     _last_result: Any = None
     _last_z_m: float = 0.0
+    #: the start gate (yaw within tolerance, every target inside s̃) has let it track
+    _gate_open: bool = False
 
     def __post_init__(self) -> None:
         self.yaw_rad = float(self.config.scenario_yaw_rad)
@@ -311,7 +321,12 @@ class AgentCore:
             self.yaw_rad = float(msg.yaw_rad)
             self.yaw_state_seq = int(msg.seq)
         if self.config.position_source == "mavlink" and msg.scenario_pos_m is not None:
-            return self._own_sample(key, msg.scenario_pos_m, msg.t_ns, mono_ns, wall_ns)
+            # The autopilot's own measurement time when the bridge gives it: a state
+            # published again with the same position (the bridge's timer) is no new sample.
+            t_ns = msg.t_ns if msg.pos_t_ns is None else msg.pos_t_ns
+            if self._last_t_ns is not None and t_ns == self._last_t_ns:
+                return None
+            return self._own_sample(key, msg.scenario_pos_m, t_ns, mono_ns, wall_ns)
         return None
 
     def on_pose(self, key: str, msg: Pose, mono_ns: int) -> None:
@@ -324,7 +339,8 @@ class AgentCore:
         if abs(x) > PLAUSIBLE_POS_M or abs(y) > PLAUSIBLE_POS_M:
             self.count_invalid(key)
             return
-        self._nbrs[sender] = _Nbr((x, y), int(msg.seq), mono_ns)
+        vx, vy = float(msg.vel_mps[0]), float(msg.vel_mps[1])
+        self._nbrs[sender] = _Nbr((x, y), (vx, vy), int(msg.seq), mono_ns)
 
     def on_watcher_cmd(self, key: str, msg: VelocityCmd, mono_ns: int) -> None:
         """A watcher's ``VelocityCmd`` arrived: remember its mode and arrival time."""
@@ -390,6 +406,7 @@ class AgentCore:
 
         # Neighbours: fresh ones are used; a stale/missing out-neighbour means HOLD.
         nbr_m: dict[str, Any] = {}
+        nbr_v: dict[str, Any] = {}
         nbr_seq: dict[str, int] = {}
         problems: list[str] = []
         for j in cfg.subscribed_ids:
@@ -398,6 +415,7 @@ class AgentCore:
                 age_ns = mono_ns - nb.arrival_mono_ns
                 if age_ns <= self._stale_ns:
                     nbr_m[j] = nb.pos_m
+                    nbr_v[j] = nb.vel_mps
                     nbr_seq[j] = nb.seq
                     continue
                 if j in cfg.out_targets:
@@ -409,8 +427,15 @@ class AgentCore:
         reason = self._latched_reason()
         if reason is None and problems:
             reason = "; ".join(problems)
+        if self.started and not self._gate_open and reason is None:
+            gate = self.start_gate_problems()
+            if gate:
+                reason = "start gate: " + "; ".join(gate)
+            else:
+                self._gate_open = True
+                log.info("start gate open: yaw within tolerance, every target inside s~")
 
-        if self.started and self.start_t0_ns is None:
+        if self._gate_open and self.start_t0_ns is None:
             resume = self.resume_t0_ns
             # Only mid-flight: a disarmed vehicle means a new flight, with a new origin.
             if resume is not None and resume <= t_ns and self.own_armed:
@@ -432,6 +457,7 @@ class AgentCore:
             started=self.started,
             hold_reason=reason,
             t_ref_s=t_ref_s,
+            neighbour_vel_mps=nbr_v,
         )
         self._last_t_ns = t_ns
         self._last_own_mono_ns = mono_ns
@@ -535,6 +561,28 @@ class AgentCore:
     def yaw_mismatch(self) -> bool:
         d = abs(_wrap_rad(self.yaw_rad - self.config.scenario_yaw_rad))
         return d > self.config.yaw_tolerance_rad
+
+    def start_gate_problems(self) -> list[str]:
+        """Why this agent may not begin tracking yet (empty: it may).
+
+        The barrier's guarantee starts from a configuration inside s̃ with the sectors
+        where the scenario put them: a yaw off by more than the tolerance (a copter put
+        down facing elsewhere, still turning to its heading) or a target outside s̃
+        would start it from outside that set, where the clamped gradient saturates the
+        command. Judged on the previous step's margins (one own-sample period old).
+        """
+        out = []
+        if self.yaw_mismatch():
+            off = math.degrees(_wrap_rad(self.yaw_rad - self.config.scenario_yaw_rad))
+            out.append(f"yaw {off:+.0f} deg off the scenario's "
+                       f"(tolerance {math.degrees(self.config.yaw_tolerance_rad):.0f} deg)")
+        res = self._last_result
+        if res is not None:
+            for k, target in enumerate(self.config.out_targets):
+                margins = [float(v) for v in res.margins_m[k]]
+                if all(math.isfinite(v) for v in margins) and min(margins) < 0.0:
+                    out.append(f"{target} outside s~ (margin {min(margins):.2f} m)")
+        return out
 
     def status(
         self, mono_ns: int, wall_ns: int, bus_invalid: Mapping[str, int] | None = None

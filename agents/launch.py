@@ -130,6 +130,8 @@ class UpConfig:
     start_timeout_s: float | None = None
     takeoff_timeout_s: float | None = None
     land_timeout_s: float | None = None
+    #: bound on waiting after take-off for every agent's yaw and targets (start gate), s
+    start_gate_timeout_s: float = 60.0
 
 
 # ------------------------------------------------------------------------------ helpers
@@ -369,7 +371,12 @@ class Launch:
         large = len(self.ids) >= ROUTER_MIN_UAVS and self.position_source == "uwb"
         state_hz = BRIDGE_STATE_LARGE_HZ if large else BRIDGE_STATE_HZ
         bridge_speed += ["--state-hz", repr(min(BRIDGE_STATE_MAX_HZ, state_hz * x))]
-        if large:  # telemetry no faster than the states made of it (simulated-time Hz)
+        if self.position_source == "mavlink":
+            # the agents step on the autopilot's positions: ask for them at the control
+            # rate (a 10 Hz position, up to 100 ms old when stepped, was one of the lags
+            # that broke links on ArduCopter SITL)
+            bridge_speed += ["--telemetry-hz", repr(self.scenario.control_rate_hz)]
+        elif large:  # telemetry no faster than the states made of it (simulated-time Hz)
             bridge_speed += ["--telemetry-hz", repr(state_hz)]
         for agent in self.ids:
             self._add(f"agent-{agent}", "agent",
@@ -481,6 +488,65 @@ class Launch:
             if time.monotonic() > deadline or self.interrupts >= 2:
                 self.failures.append(f"not landed within {timeout_s:.0f} s: {', '.join(flying)}")
                 return False
+
+    def start_gate(self) -> dict[str, str]:
+        """Agents not yet ready to start tracking -> why (empty: all ready).
+
+        Ready: a status since take-off with its yaw within tolerance and every expected
+        out-link inside s̃ (the agents' own start gate, see agents.daemon).
+        """
+        from swarm.messages import AgentStatus
+
+        waiting: dict[str, str] = {}
+        edges = [(self.ids[i], self.ids[j]) for i, j in self.scenario.edges]
+        for agent in self.ids:
+            view = self.model._agents.get(agent)
+            status = view.status if view is not None else None
+            if not isinstance(status, AgentStatus):
+                waiting[agent] = "no status"
+                continue
+            why = []
+            if status.yaw_mismatch:
+                want = self.scenario.agents[self.scenario.agent_index(agent)].yaw_rad
+                tol = self.scenario.safety.yaw_tolerance_rad
+                why.append(f"yaw {math.degrees(status.yaw_rad):.0f} deg, the scenario's "
+                           f"{math.degrees(want):.0f} +- {math.degrees(tol):.0f} deg")
+            links = {link.target: link for link in status.links}
+            for src, dst in edges:
+                if src != agent:
+                    continue
+                link = links.get(dst)
+                if link is None:
+                    why.append(f"no margins for {dst}")
+                elif not link.inside_approx:
+                    why.append(f"{dst} outside s~ (margin {min(link.margins_m):.2f} m)")
+            if why:
+                waiting[agent] = ", ".join(why)
+        return waiting
+
+    def wait_start_gate(self, timeout_s: float) -> None:
+        """Wait (bounded) until every agent may start tracking, saying whom it waits for."""
+        deadline = time.monotonic() + timeout_s
+        next_say = time.monotonic() + 2.0
+        t0 = time.monotonic()
+        while True:
+            self.pump(0.05)
+            if self.interrupted.is_set():
+                raise KeyboardInterrupt
+            self.check_children()
+            waiting = self.start_gate()
+            if not waiting:
+                if time.monotonic() - t0 > 0.5:
+                    self.say(f"start gate open after {time.monotonic() - t0:.1f} s")
+                return
+            now = time.monotonic()
+            text = "; ".join(f"{a}: {why}" for a, why in waiting.items())
+            if now > deadline:
+                raise LaunchError(f"not starting: after {timeout_s:.0f} s still waiting for "
+                                  f"{text}")
+            if now >= next_say:
+                next_say = now + 5.0
+                self.say(f"waiting before start for {text}")
 
     def fly(self) -> None:
         """Send start, run the duration with a progress bar, return (landing is separate)."""
@@ -646,6 +712,7 @@ class Launch:
             self.say(f"all {len(self.procs)} processes up in {time.monotonic() - t0:.1f} s; "
                      "taking off")
             self.wait_airborne(takeoff_timeout)
+            self.wait_start_gate(self.cfg.start_gate_timeout_s)
             self.say(f"all {n} airborne; flying {self.duration_s:g} s of scenario "
                      f"({self.duration_s / self.cfg.speed:.1f} s wall)")
             self.fly()
@@ -801,6 +868,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="TLS with mutual authentication and access control (keys in <out>/keys)")
     p.add_argument("--json", action="store_true", help="print the verdict as JSON (last line)")
     p.add_argument("--start-timeout", type=float, default=None, help="bound for start-up, s")
+    p.add_argument("--start-gate-timeout", type=float, default=60.0,
+                   help="bound on waiting after take-off until every agent's yaw is within "
+                        "tolerance and its targets inside s~, s (default 60)")
     return p
 
 
@@ -812,6 +882,9 @@ def config_from_args(ns: argparse.Namespace) -> UpConfig:
         raise ValueError(f"--speed must be a positive number, got {ns.speed}")
     if ns.duration is not None and not (ns.duration > 0 and math.isfinite(ns.duration)):
         raise ValueError(f"--duration must be a positive number of seconds, got {ns.duration}")
+    if not (ns.start_gate_timeout > 0 and math.isfinite(ns.start_gate_timeout)):
+        raise ValueError(f"--start-gate-timeout must be a positive number of seconds, "
+                         f"got {ns.start_gate_timeout}")
     if ns.router and ns.mesh:
         raise ValueError("--router and --mesh exclude each other")
     scenario = load_scenario(ns.scenario)
@@ -821,7 +894,8 @@ def config_from_args(ns: argparse.Namespace) -> UpConfig:
                     out_dir=Path(ns.out) if ns.out else None, record=not ns.no_record,
                     router=router, mesh=ns.mesh, mavlink=mavlink,
                     position_source=ns.position_source,
-                    secure=ns.secure, json=ns.json, start_timeout_s=ns.start_timeout)
+                    secure=ns.secure, json=ns.json, start_timeout_s=ns.start_timeout,
+                    start_gate_timeout_s=ns.start_gate_timeout)
 
 
 def run_up(cfg: UpConfig) -> int:

@@ -34,8 +34,15 @@ Controls on ``swarm/<swarm>/ctl``: ``land`` -> LAND; ``emergency_stop`` -> zero 
 once, then LAND (latched). We do not force-disarm: that would drop the drone from the
 sky; an operator who must cut the motors does it on the RC link.
 
-Published: ``VehicleState`` on ``swarm/<swarm>/<id>/state`` at 10 Hz (latest-wins), a
-liveliness token ``swarm/<swarm>/<id>/alive/bridge`` (:func:`bridge_alive_key`).
+Published: ``VehicleState`` on ``swarm/<swarm>/<id>/state`` (latest-wins) right after each
+new GLOBAL_POSITION_INT (so an agent flying on the autopilot's positions gets each one
+as soon as it arrives, not up to a state period later), and at ``--state-hz`` when no
+position came; a liveliness token ``swarm/<swarm>/<id>/alive/bridge``
+(:func:`bridge_alive_key`). ``VehicleState.pos_t_ns`` is when the autopilot measured that
+position: its ``time_boot_ms`` mapped to our wall clock with a one-way-delay-robust
+offset estimate (:class:`swarm.clock.OffsetEstimator`), never later than the arrival. A
+GLOBAL_POSITION_INT without a fix (ArduPilot sends lat = lon = 0 before it has one) is
+not a position: ``scenario_pos_m`` stays None until the first real one.
 
 Signing: ``--signing-key FILE`` (32 bytes) signs what we send and rejects unsigned or
 wrongly signed packets, which are counted in ``VehicleState.rejected_signing``; bytes that
@@ -78,6 +85,7 @@ from bridges._mav import (
     yaw_enu_to_ned,
     yaw_ned_to_enu,
 )
+from swarm.clock import OffsetEstimator
 
 log = logging.getLogger("swarm.bridge.mavlink")
 
@@ -217,6 +225,8 @@ class _Telemetry:
     ekf_flags: int | None = None
     heartbeat_mono: float | None = None
     statustext: str = ""
+    #: when the autopilot measured lat/lon/alt (our wall clock, ns), see the module doc
+    pos_t_ns: int | None = None
 
 
 class MavlinkBridge:
@@ -266,6 +276,8 @@ class MavlinkBridge:
         self.sent_setpoints = 0
         self._task: _STEP | None = None
         self._side_task: _STEP | None = None
+        self._boot_clock = OffsetEstimator()
+        self._new_position = False  # a GLOBAL_POSITION_INT not yet published in a state
 
     # ------------------------------------------------------------ bus entry points
     def on_cmd(self, msg: Any) -> None:
@@ -386,10 +398,14 @@ class MavlinkBridge:
             self.tel.local_pos_m = ned_to_enu(pos)
             self.tel.local_vel_mps = ned_to_enu(vel)
         elif kind == "GLOBAL_POSITION_INT":
+            self.tel.relative_alt_m = msg.relative_alt / 1000.0
+            if msg.lat == 0 and msg.lon == 0:
+                return  # no fix yet: not a place on Earth to fly from
             self.tel.lat_deg = msg.lat / 1e7
             self.tel.lon_deg = msg.lon / 1e7
             self.tel.alt_m = msg.alt / 1000.0
-            self.tel.relative_alt_m = msg.relative_alt / 1000.0
+            self.tel.pos_t_ns = self._sample_time_ns(int(msg.time_boot_ms))
+            self._new_position = True
         elif kind == "ATTITUDE":
             self.tel.yaw_rad = yaw_ned_to_enu(_finite(kind, (msg.yaw,))[0])
         elif kind == "SYS_STATUS":
@@ -402,6 +418,22 @@ class MavlinkBridge:
             text = msg.text.rstrip("\x00") if isinstance(msg.text, str) else str(msg.text)
             self.tel.statustext = text
             log.info("%s autopilot: %s", self.cfg.agent_id, text)
+
+    def _sample_time_ns(self, time_boot_ms: int) -> int:
+        """Our wall-clock time of an autopilot sample stamped ``time_boot_ms``.
+
+        Never after its arrival (now) and never before the previous sample's time, so an
+        agent that steps on these times sees them strictly increase.
+        """
+        now_ns = time.time_ns()
+        boot_ns = time_boot_ms * 1_000_000
+        self._boot_clock.add(boot_ns, now_ns)
+        mapped = self._boot_clock.to_local(boot_ns)
+        t_ns = now_ns if mapped is None else min(now_ns, mapped)
+        prev = self.tel.pos_t_ns
+        if prev is not None and t_ns <= prev:
+            t_ns = min(now_ns, prev + 1)
+        return t_ns
 
     def _command_long(self, command: int, params: Sequence[float], confirmation: int) -> None:
         assert self.target is not None
@@ -634,6 +666,7 @@ class MavlinkBridge:
             mode=t.mode, armed=t.armed, local_pos_m=t.local_pos_m, local_vel_mps=t.local_vel_mps,
             yaw_rad=t.yaw_rad, lat_deg=t.lat_deg if lat_ok else None,
             lon_deg=t.lon_deg if lon_ok else None, alt_m=t.alt_m, scenario_pos_m=scen,
+            pos_t_ns=t.pos_t_ns if scen is not None else None,
             heartbeat_age_s=max(0.0, now - hb), battery_v=t.battery_v,
             battery_pct=(min(100.0, max(0.0, t.battery_pct)) if t.battery_pct is not None
                          else None),
@@ -686,7 +719,8 @@ class MavlinkBridge:
                 next_hb = now + 1.0
                 self.mav.heartbeat_send(R.MAV_TYPE_ONBOARD_CONTROLLER, R.MAV_AUTOPILOT_INVALID,
                                         0, 0, R.MAV_STATE_ACTIVE)
-            if now >= next_state and self.publish_state is not None:
+            if self.publish_state is not None and (now >= next_state or self._new_position):
+                self._new_position = False
                 next_state = now + 1.0 / self.cfg.state_hz
                 state_seq += 1
                 try:

@@ -209,7 +209,8 @@ def verify(rec: Recording, scenario: Any) -> VerifyReport:
         res = report.agents[agent] = AgentVerify(agent)
         uwb = {m.t_ns: m.pos_m for m in data.get((agent, "uwb"), [])}
         states = data.get((agent, "state"), [])
-        state_pos = {m.t_ns: m.scenario_pos_m for m in states if m.scenario_pos_m is not None}
+        state_pos = {(m.t_ns if m.pos_t_ns is None else m.pos_t_ns): m.scenario_pos_m
+                     for m in states if m.scenario_pos_m is not None}
         state_yaw = {m.seq: m.yaw_rad for m in states}
         poses: dict[str, dict[int, Any]] = {}
         ctrl = build_controller(scenario, agent)
@@ -228,6 +229,7 @@ def verify(rec: Recording, scenario: Any) -> VerifyReport:
                 res.problems.append(f"cmd seq {cmd.seq}: no own sample with t_ns {cmd.src_t_ns}")
                 continue
             nbrs: dict[str, tuple[float, float]] = {}
+            nbr_v: dict[str, tuple[float, float]] = {}
             yaw: float | None = None
             missing = False
             for j, seq in cmd.nbr_seq.items():
@@ -239,13 +241,14 @@ def verify(rec: Recording, scenario: Any) -> VerifyReport:
                     continue
                 table = poses.get(j)
                 if table is None:
-                    table = poses[j] = {m.seq: m.pos_m for m in data.get((j, "pose"), [])}
-                p = table.get(seq)
-                if p is None:
+                    table = poses[j] = {m.seq: m for m in data.get((j, "pose"), [])}
+                pose = table.get(seq)
+                if pose is None:
                     missing = True
                     res.problems.append(f"cmd seq {cmd.seq}: pose {j} seq {seq} not recorded")
                     continue
-                nbrs[j] = (p[0], p[1])
+                nbrs[j] = (pose.pos_m[0], pose.pos_m[1])
+                nbr_v[j] = (pose.vel_mps[0], pose.vel_mps[1])
             started = cmd.mode != "idle"
             if cmd.ref_t0_ns is not None:
                 t0_ns = cmd.ref_t0_ns  # recorded (kept across a restart of the agent)
@@ -255,7 +258,7 @@ def verify(rec: Recording, scenario: Any) -> VerifyReport:
             result = ctrl.step(t_ns=cmd.src_t_ns, own_pos_m=(own[0], own[1]), neighbours_m=nbrs,
                                yaw_rad=yaw, started=started,
                                hold_reason=(cmd.reason if cmd.mode == "hold" else None),
-                               t_ref_s=t_ref_s)
+                               t_ref_s=t_ref_s, neighbour_vel_mps=nbr_v)
             if missing:
                 res.skipped += 1  # stepped (the filter must advance) but not comparable
                 continue

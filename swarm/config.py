@@ -86,12 +86,14 @@ class AgentConfig:
 
 @dataclass(frozen=True)
 class FovConfig:
-    """s̃ construction (MATH.md §2) and the FOV barrier gain and clamp (§3)."""
+    """s̃ construction (MATH.md §2), the FOV barrier gain and clamp (§3), and the law's
+    look-ahead ``predict_s`` (T_p, s; 0 = the paper's law; see ControlParams)."""
 
     construction: str = "chord"  # "chord" | "lens"
     kappa: float = 1.0
     k_fov: float = 3.0
     eps_frac: float = 0.02
+    predict_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -305,6 +307,7 @@ class Scenario:
         return control.ControlParams(
             k_fov=self.fov.k_fov,
             eps_frac=self.fov.eps_frac,
+            predict_s=self.fov.predict_s,
             collision=self.collision.enabled,
             k_c=self.collision.k_c,
             r_c_m=self.collision.r_c_m,
@@ -497,6 +500,8 @@ def parse_scenario(text: str, *, source: str = "<string>", force: bool = False) 
         kappa=ft.number("kappa", 1.0, lambda v: None if v >= 0.5 else "must be ≥ 0.5"),
         k_fov=ft.number("k_fov", 3.0, _positive),
         eps_frac=ft.number("eps_frac", 0.02, lambda v: None if 0 < v < 1 else "must be in (0, 1)"),
+        predict_s=ft.number("predict_s", 0.0,
+                            lambda v: None if 0 <= v <= 5 else "must be in [0, 5] s"),
     )
     ft.finish()
 
@@ -795,6 +800,7 @@ def dump_scenario(
         f"kappa = {_fmt(base.fov.kappa)}",
         f"k_fov = {_fmt(base.fov.k_fov)}",
         f"eps_frac = {_fmt(base.fov.eps_frac)}",
+        f"predict_s = {_fmt(base.fov.predict_s)}",
         "",
         "[collision]",
         f"enabled = {'true' if base.collision.enabled else 'false'}",

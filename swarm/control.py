@@ -94,7 +94,10 @@ class ControlParams:
 
     k_fov: FOV barrier gain; eps_frac: clamp ε_q = eps_frac·ρ_q²; collision: avoidance on;
     k_c, r_c_m, r_h_m: collision gain, soft and hard radius (m); v_max_mps: speed cap;
-    a_max_mps2: the command may change by at most a_max·dt per step.
+    a_max_mps2: the command may change by at most a_max·dt per step. predict_s: the law's
+    look-ahead T_p, s (MATH.md §3 "Loop lag"): the potentials are evaluated at the
+    configuration predicted T_p ahead, x̂ = x + T_p·v̂ for the agent and each neighbour
+    (v̂ their velocity estimates); 0 is the paper's law.
     """
 
     k_fov: float = 3.0
@@ -105,8 +108,13 @@ class ControlParams:
     r_h_m: float = 0.6
     v_max_mps: float = 3.0
     a_max_mps2: float = 3.0
+    predict_s: float = 0.0
 
     def __post_init__(self) -> None:
+        if not (isinstance(self.predict_s, int | float) and math.isfinite(self.predict_s)
+                and 0.0 <= self.predict_s <= 5.0):
+            raise ControlError(
+                f"ControlParams.predict_s must be a number in [0, 5] s, got {self.predict_s!r}")
         for name in ("k_fov", "v_max_mps", "a_max_mps2", "r_c_m", "r_h_m"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
@@ -1104,6 +1112,7 @@ class AgentController:
         started: bool = True,
         hold_reason: str | None = None,
         t_ref_s: float = 0.0,
+        neighbour_vel_mps: Mapping[str, Sequence[float] | np.ndarray] | None = None,
     ) -> StepResult:
         """One step on a new own-position sample.
 
@@ -1111,7 +1120,11 @@ class AgentController:
         ENU m; neighbours_m: latest positions of out-neighbours and collision candidates
         by agent id (the own id, if present, is ignored); yaw_rad: current yaw (None: the
         configured one); started: False gives mode "idle"; hold_reason: not None gives
-        mode "hold"; t_ref_s: seconds since the run started (for the reference).
+        mode "hold"; t_ref_s: seconds since the run started (for the reference);
+        neighbour_vel_mps: their velocity estimates (ENU m/s, by id; a missing one counts
+        as zero) for the look-ahead ``params.predict_s`` (the own velocity is the
+        filter's). Margins, sector membership and collision flags are those of the
+        measured positions; only the commanded terms use the predicted ones.
         A missing or non-finite out-neighbour position, or a non-finite own sample,
         puts the agent in hold with the reason named; the step never raises on data.
         """
@@ -1144,6 +1157,21 @@ class AgentController:
             else:
                 bad_nbr.append(name)
 
+        tp = params.predict_s
+        if tp > 0.0:
+            # The law on the configuration T_p ahead (phase lead for the vehicle's lag).
+            qx, qy = px + tp * self._vx, py + tp * self._vy
+            vels = neighbour_vel_mps or {}
+            ahead: dict[str, tuple[float, float]] = {}
+            for name, (x, y) in nbrs.items():
+                v = vels.get(name)
+                vx, vy = (float(v[0]), float(v[1])) if v is not None else (0.0, 0.0)
+                if not (math.isfinite(vx) and math.isfinite(vy)):
+                    vx = vy = 0.0
+                ahead[name] = (x + tp * vx, y + tp * vy)
+        else:
+            qx, qy, ahead = px, py, nbrs
+
         k = len(self._edge_const)
         margins = [[math.nan] * 4 for _ in range(k)]
         ins = [False] * k
@@ -1162,13 +1190,16 @@ class AgentController:
         wos = self._wo
         eps_frac = params.eps_frac
         for e, (tgt, _off, rad, _mount, cos_half, rho_s) in enumerate(self._edge_const):
-            tp = nbrs.get(tgt)
-            if tp is None or not have_pos:
+            tpos = nbrs.get(tgt)
+            if tpos is None or not have_pos:
                 missing.append(tgt)
                 continue
-            tx, ty = tp
+            tx, ty = tpos
             wo, c, s = wos[e]
             gx, gy, en, cl, (d1, d2, d3, d4) = _edge_terms_xy(px, py, tx, ty, wo, rad, eps_frac)
+            if ahead is not nbrs:
+                ax_, ay_ = ahead[tgt]
+                gx, gy, _en, cl, _d = _edge_terms_xy(qx, qy, ax_, ay_, wo, rad, eps_frac)
             ux = ux + kf * gx
             uy = uy + kf * gy
             energy[e] = en
@@ -1189,7 +1220,7 @@ class AgentController:
             incol[e] = r2 < rc2
 
         if params.collision and have_pos:
-            cx, cy, ccl = _collision_xy(px, py, list(nbrs.values()), params)
+            cx, cy, ccl = _collision_xy(qx, qy, list(ahead.values()), params)
             ux = ux + cx
             uy = uy + cy
             clamped = clamped or ccl
@@ -1197,12 +1228,12 @@ class AgentController:
             ax = 0.0
             ay = 0.0
             for tgt, gain in self.attraction.items():
-                tp = nbrs.get(tgt)
-                if tp is None:
+                tpos = ahead.get(tgt)
+                if tpos is None:
                     missing.append(tgt)
                     continue
-                ax = ax + gain * (tp[0] - px)
-                ay = ay + gain * (tp[1] - py)
+                ax = ax + gain * (tpos[0] - qx)
+                ay = ay + gain * (tpos[1] - qy)
             ux = ux + ax
             uy = uy + ay
         if self.reference is not None and have_pos:

@@ -181,6 +181,9 @@ class VehicleState(_Base, frozen=True, forbid_unknown_fields=True, kw_only=True)
     link_lost / link_received: MAVLink packets lost / received (sequence gaps).
     rejected_signing / malformed: packets dropped for a bad signature / a parse error.
     watchdog: the bridge's command-watchdog state (e.g. ``ok``, ``zero``, ``failsafe``).
+    pos_t_ns: when the autopilot measured the global position (its own clock mapped to
+    the bridge's wall clock, ns since the epoch; None with no position): an agent flying
+    on ``scenario_pos_m`` steps once per new ``pos_t_ns`` and stamps its step with it.
     """
 
     agent: Id
@@ -204,6 +207,7 @@ class VehicleState(_Base, frozen=True, forbid_unknown_fields=True, kw_only=True)
     rejected_signing: Count
     malformed: Count
     watchdog: Text
+    pos_t_ns: TimeNs | None = None
 
 
 class LinkStatus(_Base, frozen=True, forbid_unknown_fields=True, kw_only=True):

@@ -669,7 +669,8 @@ def simulate_setup(setup: SimSetup) -> SimResult:
 
     Per control tick (dt = 1/control_rate): the UWB samples due since the last tick
     feed the EMA filters (dropouts skipped; every agent gets one valid sample at t = 0);
-    the law runs on the filtered positions; commands are saturated per agent (speed cap
+    the law runs on the filtered positions (predicted ``params.predict_s`` ahead with the
+    filters' velocity estimates, as the agent does); commands are saturated per agent (speed cap
     v_max_mps[i], change a_max·dt); link margins, sector membership and distances are
     evaluated on the true positions; then the vehicles advance with wind. A collision
     barrier clamp (a pair inside r_h as the law saw it) shows up as a "collision" event
@@ -765,8 +766,10 @@ def simulate_setup(setup: SimSetup) -> SimResult:
         for i in leaders.tolist():
             u_ref[i] = setup.reference.velocity_xy(t, est[i, 0], est[i, 1])
         cand, pairs, pdist = _candidate_pairs(pos, est, params.r_c_m)
+        # the law's look-ahead (ControlParams.predict_s): on x̂ = x + T_p·v̂
+        law_pos = est + params.predict_s * filt.vel_mps if params.predict_s > 0 else est
         terms = control.swarm_command_detail(
-            est,
+            law_pos,
             edges,
             off_w,
             rad,

@@ -290,6 +290,8 @@ def verify_agent(s: Swarm, a: str) -> list[VelocityCmd]:
     ctrl = independent_controller(a)
     t0 = next((c.src_t_ns for c in steps if c.mode != "idle"), None)
     for c in steps:
+        if c.ref_t0_ns is not None:
+            t0 = c.ref_t0_ns  # the reference origin: the first step with the start gate open
         pos, _ = published[c.src_t_ns]
         nbrs = {j: poses[j][seq].pos_m[:2] for j, seq in c.nbr_seq.items() if j != a}
         # the own id in nbr_seq names the VehicleState whose yaw turned the sectors
