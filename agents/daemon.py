@@ -65,8 +65,8 @@ Rules the core implements (documented here once; tests in tests/unit/test_daemon
   the agent's first ``cmd`` with ``mode != "idle"`` and ``src_t_ns != 0`` (after start a
   stepped cmd is never idle); it is also reported in the log line at start.
 - **Start gate.** After ``start`` an agent begins tracking only once its yaw is within
-  ``safety.yaw_tolerance_rad`` of the scenario's and every out-target is inside s̃ (by
-  the previous step's margins); until then it holds with reason ``start gate: ...``
+  ``safety.yaw_tolerance_rad`` of the scenario's and every out-target is inside s̃ (at
+  the sample being stepped); until then it holds with reason ``start gate: ...``
   naming what is off. The gate opens once and stays open (a link that breaks in
   flight is the barrier's to recover, not a reason to stop). The leader's reference
   origin is the first sample stepped with the gate open.
@@ -428,7 +428,7 @@ class AgentCore:
         if reason is None and problems:
             reason = "; ".join(problems)
         if self.started and not self._gate_open and reason is None:
-            gate = self.start_gate_problems()
+            gate = self.start_gate_problems((x, y), nbr_m)
             if gate:
                 reason = "start gate: " + "; ".join(gate)
             else:
@@ -562,26 +562,27 @@ class AgentCore:
         d = abs(_wrap_rad(self.yaw_rad - self.config.scenario_yaw_rad))
         return d > self.config.yaw_tolerance_rad
 
-    def start_gate_problems(self) -> list[str]:
-        """Why this agent may not begin tracking yet (empty: it may).
+    def start_gate_problems(
+        self, own_pos_m: Sequence[float], nbr_m: Mapping[str, Sequence[float]]
+    ) -> list[str]:
+        """Why this agent may not begin tracking yet (empty: it may), at the own sample
+        ``own_pos_m`` with the fresh neighbour positions ``nbr_m`` (ENU m).
 
         The barrier's guarantee starts from a configuration inside s̃ with the sectors
         where the scenario put them: a yaw off by more than the tolerance (a copter put
         down facing elsewhere, still turning to its heading) or a target outside s̃
         would start it from outside that set, where the clamped gradient saturates the
-        command. Judged on the previous step's margins (one own-sample period old).
+        command.
         """
         out = []
         if self.yaw_mismatch():
             off = math.degrees(_wrap_rad(self.yaw_rad - self.config.scenario_yaw_rad))
             out.append(f"yaw {off:+.0f} deg off the scenario's "
                        f"(tolerance {math.degrees(self.config.yaw_tolerance_rad):.0f} deg)")
-        res = self._last_result
-        if res is not None:
-            for k, target in enumerate(self.config.out_targets):
-                margins = [float(v) for v in res.margins_m[k]]
-                if all(math.isfinite(v) for v in margins) and min(margins) < 0.0:
-                    out.append(f"{target} outside s~ (margin {min(margins):.2f} m)")
+        margins = self.controller.edge_margins_m(own_pos_m, nbr_m, self.yaw_rad)
+        for target, m in zip(self.config.out_targets, margins, strict=True):
+            if m is not None and min(m) < 0.0:  # no position at all holds anyway
+                out.append(f"{target} outside s~ (margin {min(m):.2f} m)")
         return out
 
     def status(

@@ -93,7 +93,7 @@ class FovConfig:
     kappa: float = 1.0
     k_fov: float = 3.0
     eps_frac: float = 0.02
-    predict_s: float = 0.0
+    predict_s: float = 0.6
 
 
 @dataclass(frozen=True)
@@ -500,7 +500,7 @@ def parse_scenario(text: str, *, source: str = "<string>", force: bool = False) 
         kappa=ft.number("kappa", 1.0, lambda v: None if v >= 0.5 else "must be ≥ 0.5"),
         k_fov=ft.number("k_fov", 3.0, _positive),
         eps_frac=ft.number("eps_frac", 0.02, lambda v: None if 0 < v < 1 else "must be in (0, 1)"),
-        predict_s=ft.number("predict_s", 0.0,
+        predict_s=ft.number("predict_s", 0.6,
                             lambda v: None if 0 <= v <= 5 else "must be in [0, 5] s"),
     )
     ft.finish()

@@ -1077,6 +1077,33 @@ class AgentController:
         self._wo = out
         self._wo_yaw = yaw
 
+    def edge_margins_m(
+        self,
+        own_pos_m: Sequence[float],
+        neighbours_m: Mapping[str, Sequence[float]],
+        yaw_rad: float | None = None,
+    ) -> list[tuple[float, float, float, float] | None]:
+        """Margins (m, > 0 inside) of the four points of each out-edge, in out-edge order,
+        at the given positions (ENU m) and yaw (None: the configured one); None for an
+        edge whose target is not in ``neighbours_m``. Same formula as :meth:`step`'s
+        margins, without touching the controller's state.
+        """
+        yaw = self.yaw_rad if yaw_rad is None else float(yaw_rad)
+        if yaw != self._wo_yaw:
+            self._rotate_offsets(yaw)
+        px, py = float(own_pos_m[0]), float(own_pos_m[1])
+        out: list[tuple[float, float, float, float] | None] = []
+        for e, (tgt, _off, rad, _mount, _ch, _rho) in enumerate(self._edge_const):
+            tpos = neighbours_m.get(tgt)
+            if tpos is None:
+                out.append(None)
+                continue
+            *_, (d1, d2, d3, d4) = _edge_terms_xy(
+                px, py, float(tpos[0]), float(tpos[1]), self._wo[e][0], rad, self.params.eps_frac)
+            out.append((rad[0] - math.sqrt(d1), math.sqrt(d2) - rad[1],
+                        math.sqrt(d3) - rad[2], math.sqrt(d4) - rad[3]))
+        return out
+
     def reset(self) -> None:
         """Forget the filter state and the previous output."""
         self._fx = math.nan

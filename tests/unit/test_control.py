@@ -489,3 +489,46 @@ def test_controller_deterministic():
     for r1, r2 in zip(*outs, strict=True):
         assert r1.cmd_mps.tobytes() == r2.cmd_mps.tobytes()
         assert r1.margins_m.tobytes() == r2.margins_m.tobytes()
+
+
+def test_look_ahead_evaluates_the_law_on_the_predicted_configuration():
+    """predict_s = T_p: the commanded terms are those of x + T_p·v (own velocity from the
+    filter, the neighbours' as given); margins stay those of the measured positions."""
+    import dataclasses
+
+    tp = 0.6
+    params = dataclasses.replace(PARAMS, predict_s=tp, a_max_mps2=100.0)
+    vp = fov.virtual_points(math.pi / 2, 8.0)
+    edges = [C.OutEdge("t0", vp.offsets_m, vp.radii_m, 0.0, beta_rad=vp.beta_rad)]
+    ctl = C.AgentController(agent_id="me", out_edges=edges, params=params, filter_tau_s=0.0,
+                            attraction={"t0": 0.2})
+    nbrs = {"t0": np.array([4.0, 1.8]), "x": np.array([1.0, 0.3])}
+    vels = {"t0": (0.5, -0.2), "x": (0.0, 1.0)}
+    ctl.step(t_ns=0, own_pos_m=(0.0, 0.0), neighbours_m=nbrs, neighbour_vel_mps=vels)
+    r = ctl.step(t_ns=1_000_000_000, own_pos_m=(0.3, -0.1), neighbours_m=nbrs,
+                 neighbour_vel_mps=vels)  # own velocity estimate (0.3, -0.1) m/s (tau 0)
+    own_ahead = np.array([0.3, -0.1]) * (1 + tp)
+    ahead = {j: nbrs[j] + tp * np.asarray(vels[j]) for j in nbrs}
+    raw = C.agent_command(own_ahead, ahead["t0"][None], fov.world_offsets(vp, 0.0)[None],
+                          vp.radii_m[None], np.stack(list(ahead.values())), params,
+                          attraction=[(ahead["t0"], 0.2)])
+    np.testing.assert_allclose(r.cmd_mps, C.saturate(raw, np.zeros(2), 1.0, params), rtol=1e-12)
+    np.testing.assert_allclose(r.margins_m[0], fov.margins_m(nbrs["t0"], (0.3, -0.1), 0.0, vp),
+                               atol=1e-12)
+    assert ctl.edge_margins_m((0.3, -0.1), nbrs)[0] == pytest.approx(r.margins_m[0].tolist())
+    # T_p = 0 is the paper's law whatever the velocities
+    c0 = C.AgentController(agent_id="me", out_edges=edges, params=PARAMS, filter_tau_s=0.0)
+    c1 = C.AgentController(agent_id="me", out_edges=edges, params=PARAMS, filter_tau_s=0.0)
+    for c, v in ((c0, None), (c1, vels)):
+        c.step(t_ns=0, own_pos_m=(0.0, 0.0), neighbours_m=nbrs, neighbour_vel_mps=v)
+    a = c0.step(t_ns=10**9, own_pos_m=(0.3, -0.1), neighbours_m=nbrs)
+    b = c1.step(t_ns=10**9, own_pos_m=(0.3, -0.1), neighbours_m=nbrs, neighbour_vel_mps=vels)
+    assert a.cmd_mps.tolist() == b.cmd_mps.tolist()
+
+
+@pytest.mark.parametrize("bad", [-0.1, 5.5, math.nan])
+def test_look_ahead_out_of_range_is_refused(bad):
+    import dataclasses
+
+    with pytest.raises(C.ControlError, match="predict_s"):
+        dataclasses.replace(PARAMS, predict_s=bad)

@@ -475,3 +475,62 @@ def test_resume_file_round_trip_window_and_bad_content(tmp_path):
     f.remove()
     f.remove()  # idempotent
     assert not f.path.exists()
+
+
+def _state_at(agent, seq, *, yaw, pos=None, pos_t_ns=None):
+    st = state(agent, seq, yaw=yaw, pos=pos)
+    return VehicleState(**{**{f: getattr(st, f) for f in st.__struct_fields__},
+                           "pos_t_ns": pos_t_ns})
+
+
+def test_start_gate_holds_while_the_yaw_is_off_then_opens_once(scenario):
+    core = make_core(scenario, "uav2")
+    core.boot(0)
+    feed_all_neighbours(core, scenario, 0)
+    core.handle("state", key("uav2", "state"), state("uav2", 1, yaw=math.radians(90.0)), 0, 0)
+    core.handle("ctl", CTL, ctl("start"), 0, 0)
+    for k in range(3):
+        out = own(core, k, (10 + k) * MS, 4.5, 1.0)
+        assert out.cmd.mode == "hold" and out.cmd.reason.startswith("start gate: yaw +90 deg")
+        assert out.cmd.vel_mps == (0.0, 0.0, 0.0) and out.cmd.ref_t0_ns is None
+    core.handle("state", key("uav2", "state"), state("uav2", 2, yaw=math.radians(60.0)), 13 * MS, 0)
+    out = own(core, 3, 14 * MS, 4.5, 1.0)
+    assert out.cmd.mode == "hold" and out.cmd.reason == (
+        "start gate: yaw +60 deg off the scenario's (tolerance 10 deg); "
+        "uav3 outside s~ (margin -3.69 m)")
+    core.handle("state", key("uav2", "state"), state("uav2", 3, yaw=math.radians(4.0)), 14 * MS, 0)
+    out = own(core, 4, 15 * MS, 4.5, 1.0)
+    assert out.cmd.mode == "track" and out.cmd.ref_t0_ns == out.cmd.src_t_ns  # origin: gate open
+    # once open it stays open: a yaw off in flight is the law's to live with, not a stop
+    core.handle("state", key("uav2", "state"), state("uav2", 5, yaw=math.radians(40.0)), 16 * MS, 0)
+    assert own(core, 5, 17 * MS, 4.5, 1.0).cmd.mode == "track"
+
+
+def test_start_gate_holds_while_a_target_is_outside_s_tilde(scenario):
+    core = make_core(scenario, "uav3")  # senses uav4 in its forward sector
+    core.boot(0)
+    feed_all_neighbours(core, scenario, 0)
+    core.handle("ctl", CTL, ctl("start"), 0, 0)
+    nbr(core, "uav4", 1, 1 * MS, (9.0, 5.0))  # 5.5 m left of the sector's axis, 4.5 m ahead
+    out = own(core, 1, 20 * MS, 9.0, -0.5)
+    assert out.cmd.mode == "hold" and "start gate: uav4 outside s~ (margin -" in out.cmd.reason
+    assert core.status(21 * MS, 0).mode == "hold"
+    nbr(core, "uav4", 2, 22 * MS, (13.5, 0.0))
+    assert own(core, 3, 40 * MS, 9.0, -0.5).cmd.mode == "track"
+
+
+def test_mavlink_source_steps_once_per_autopilot_sample_time(scenario):
+    core = make_core(scenario, "uav2", position_source="mavlink")
+    core.boot(0)
+    feed_all_neighbours(core, scenario, 0)
+    t_pos = T_OFFSET + 5 * MS
+    st = _state_at("uav2", 2, yaw=0.0, pos=(4.5, 1.0, 5.0), pos_t_ns=t_pos)
+    out = core.handle("state", key("uav2", "state"), st, 12 * MS, 0)
+    assert out.cmd.src_t_ns == t_pos  # the autopilot's measurement time, not the state's
+    # the bridge's timer repeats the state with the same position: no new sample, no step
+    again = _state_at("uav2", 3, yaw=0.0, pos=(4.5, 1.0, 5.0), pos_t_ns=t_pos)
+    assert core.handle("state", key("uav2", "state"), again, 13 * MS, 0) is None
+    assert core.invalid == {}
+    newer = _state_at("uav2", 4, yaw=0.0, pos=(4.5, 1.0, 5.0), pos_t_ns=t_pos + 20 * MS)
+    assert core.handle("state", key("uav2", "state"), newer, 14 * MS, 0).cmd.src_t_ns == (
+        t_pos + 20 * MS)
