@@ -7,7 +7,11 @@ same way, from its ``pose`` messages on the recorder's clock (log_time):
   the sensing agent i of each edge i→j, with the latest pose of j at that time and the
   sector assigned at t₀ (``scenario.edge_sectors()``), turned by i's latest status yaw
   (the scenario's before any). A link is *held* when all four margins stay ≥ 0 (the
-  target stays in s̃, so in the true sector) at every sample.
+  target stays in s̃, so in the true sector) at every sample of its *flight window*:
+  from i's first ``track`` command (after ``start`` and its start gate: a copter still
+  turning to its heading on the ground is not flying the law) to the first ``land`` or
+  ``emergency_stop`` control; the whole recording when i never tracked or nothing
+  landed it. The figures show every sample.
 - **Distances**: every pair at every pose sample of either agent (the other's latest).
 - **max speed**: the largest commanded speed ‖cmd.vel_mps[:2]‖.
 - **Events**: hold and stale (cmd mode/reason transitions and status), clamp (a
@@ -77,6 +81,16 @@ class FlightData:
     invalid_samples: int = 0
     #: agent -> {uwb sample t_ns: recorder receive time}, to time the pipeline on one clock
     uwb_log: dict[str, dict[int, int]] = field(default_factory=dict)
+    #: log time of the first ``land`` / ``emergency_stop`` control (None: none recorded)
+    land_ns: int | None = None
+
+    def flight_window_ns(self, agent: str) -> tuple[int, int]:
+        """[from, to] log times in which ``agent``'s links are judged (module docstring)."""
+        first = next((t for t, mode, *_ in self.cmd_meta.get(agent, ()) if mode == "track"),
+                     None)
+        lo = first if first is not None else -(2**63)
+        hi = self.land_ns if self.land_ns is not None and self.land_ns >= lo else 2**63 - 1
+        return lo, hi
 
 
 def load_flight(rec: Recording, scenario: Any | None = None) -> FlightData:
@@ -105,6 +119,8 @@ def load_flight(rec: Recording, scenario: Any | None = None) -> FlightData:
             continue
         if parts.agent is not None and parts.kind in ("pose", "cmd", "status", "uwb", "state"):
             chans[cid] = (ch.topic, parts.agent, parts.kind)
+        elif parts.kind == "ctl":
+            chans[cid] = (ch.topic, "", "ctl")
     pose_t: dict[str, list[int]] = {}
     pose_p: dict[str, list[tuple[float, float]]] = {}
     cmd_t: dict[str, list[int]] = {}
@@ -116,6 +132,7 @@ def load_flight(rec: Recording, scenario: Any | None = None) -> FlightData:
     modes: dict[str, list[tuple[int, str, str]]] = {}
     fox: list[tuple[int, int, str]] = []
     uwb_log: dict[str, dict[int, int]] = {}
+    land_ns: int | None = None
     want = set(chans) | ({log_chan} if log_chan is not None else set())
     types = _keys.KINDS
     for cid, _seq, log_ns, _pub, data in rec.messages(channel_ids=want):
@@ -127,6 +144,14 @@ def load_flight(rec: Recording, scenario: Any | None = None) -> FlightData:
                 pass
             continue
         key, agent, kind = chans[cid]
+        if kind == "ctl":
+            try:
+                ctl = _msgs.decode(_msgs.Control, data)
+            except _msgs.MessageError:
+                continue
+            if ctl.action in ("land", "emergency_stop") and land_ns is None:
+                land_ns = log_ns
+            continue
         msg = _msgs.decode(types[kind], data)
         seqs.setdefault(key, []).append(msg.seq)
         if kind == "uwb":
@@ -159,7 +184,7 @@ def load_flight(rec: Recording, scenario: Any | None = None) -> FlightData:
                  np.asarray(yaw_v.get(a, []), dtype=np.float64)) for a in ids},
         seqs={k: np.asarray(v, dtype=np.int64) for k, v in seqs.items()},
         uwb_log=uwb_log,
-        status_modes=modes, foxglove_logs=fox, invalid_samples=invalid,
+        status_modes=modes, foxglove_logs=fox, invalid_samples=invalid, land_ns=land_ns,
     )
 
 
@@ -301,11 +326,17 @@ def _transitions(flags: np.ndarray) -> int:
     return int(f[0] + np.count_nonzero(np.diff(f) == 1))
 
 
+def _in_window(m: EdgeMargins, lo_ns: int, hi_ns: int) -> EdgeMargins:
+    keep = (m.t_ns >= lo_ns) & (m.t_ns <= hi_ns)
+    return EdgeMargins(m.name, m.t_ns[keep], m.margins_m[keep], m.radii_m)
+
+
 def compute_verdict(fd: FlightData, margins: list[EdgeMargins] | None = None,
                     distances: list[PairDistance] | None = None) -> Verdict:
     """The verdict of one flight (see the module docstring for each figure)."""
     sc = fd.scenario
     margins = edge_margins(fd) if margins is None else margins
+    margins = [_in_window(m, *fd.flight_window_ns(m.name.split(">")[0])) for m in margins]
     distances = pair_distances(fd) if distances is None else distances
     held = {m.name: bool(len(m.t_ns) > 0 and np.all(m.margins_m >= 0.0)) for m in margins}
     per_edge = {m.name: float(m.margins_m.min()) if m.margins_m.size else math.inf

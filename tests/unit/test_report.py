@@ -170,3 +170,32 @@ def test_open_recording_names_a_missing_footer(tmp_path: Path) -> None:
     path.write_bytes(path.read_bytes()[:-10])
     with pytest.raises(McapFormatError, match="truncated"):
         open_recording(path)
+
+
+def test_links_are_judged_from_the_first_track_command_to_the_landing() -> None:
+    """A copter that starts facing elsewhere, turns on the ground and is only then started
+    (the start gate) is not a broken link; neither is what happens after ``land``."""
+    sc = load_scenario("paper")
+    s = 1_000_000_000
+    t = np.arange(10, dtype=np.int64) * s
+    poses = {a.id: report.Series(t, np.tile(a.start_pos_m, (10, 1)).astype(float))
+             for a in sc.agents}
+    outside = np.array([9.0, 5.0])  # beside uav3, out of its forward sector
+    poses["uav4"].values[1] = outside  # before uav3 tracks (t = 2 s)
+    poses["uav4"].values[8] = outside  # after the land control (t = 7 s)
+
+    def flight(track_at_s: int | None, land_at_s: int | None) -> report.FlightData:
+        meta = {a.id: ([] if track_at_s is None else [(track_at_s * s, "track", "", 0, 0)])
+                for a in sc.agents}
+        empty = report.Series(np.zeros(0, np.int64), np.zeros((0, 2)))
+        return report.FlightData(
+            path="crafted", scenario=sc, ids=sc.ids, t0_ns=0, poses=poses,
+            cmds={a: empty for a in sc.ids}, cmd_meta=meta,
+            yaw={a: (np.zeros(0, np.int64), np.zeros(0)) for a in sc.ids}, seqs={},
+            status_modes={}, land_ns=None if land_at_s is None else land_at_s * s)
+
+    held = report.compute_verdict(flight(2, 7))
+    assert held.ok and held.min_margin_per_edge_m["uav3>uav4"] > 0
+    for track, land in ((None, 7), (2, None), (None, None)):
+        v = report.compute_verdict(flight(track, land))
+        assert not v.links_held["uav3>uav4"] and v.links_held["uav2>uav3"]
