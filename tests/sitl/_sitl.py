@@ -1,0 +1,123 @@
+"""Shared pieces of the SITL tests: the binary, ``swarm up`` runs and their checks.
+
+The SITL tests fly the real ArduCopter firmware (``SWARM_SITL_ARDUCOPTER`` names the
+binary; ``.ci/run`` points it at ``../shared/sitl/arducopter/arducopter``). Every process
+a test starts is stopped by it; :func:`no_process_left` checks, through /proc, that no
+``arducopter`` or ``swarm`` process of the run is left (their cwd or argv name the run
+directory).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+BIN = os.environ.get("SWARM_SITL_ARDUCOPTER", "")
+needs_sitl = pytest.mark.skipif(
+    not (BIN and os.access(BIN, os.X_OK)),
+    reason="set SWARM_SITL_ARDUCOPTER to an ArduCopter SITL binary (ArduPilot's "
+           "./waf configure --board sitl && ./waf copter)")
+SITL_MARKS = [pytest.mark.sitl, pytest.mark.integration, pytest.mark.slow, needs_sitl]
+#: keys whose messages may not be lost (reliable, blocking congestion control)
+MUST_NOT_LOSE = ("cmd", "pose", "uwb", "ctl")
+
+
+def swarm_argv(*words: str) -> list[str]:
+    return [sys.executable, "-m", "swarm.cli", *words]
+
+
+def run_up(out_dir: Path, *args: str, timeout_s: float = 420.0) -> tuple[int, dict[str, Any]]:
+    """``swarm up ... --json --out out_dir``: exit code and the JSON verdict line."""
+    argv = swarm_argv("up", *args, "--json", "--out", str(out_dir))
+    log = out_dir.parent / f"{out_dir.name}.console.log"
+    with open(log, "wb") as err:
+        proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=err,
+                                start_new_session=True)
+        try:
+            out, _ = proc.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, 2)
+            try:
+                out, _ = proc.communicate(timeout=60)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, 9)
+                out, _ = proc.communicate()
+            pytest.fail(f"swarm up did not finish within {timeout_s:.0f} s; {log}:\n"
+                        + log.read_text(errors="replace")[-3000:])
+    lines = [ln for ln in out.decode(errors="replace").splitlines() if ln.strip()]
+    try:
+        verdict = json.loads(lines[-1])
+    except (IndexError, ValueError):
+        pytest.fail(f"swarm up printed no JSON verdict (exit {proc.returncode}); {log}:\n"
+                    + log.read_text(errors="replace")[-3000:])
+    return proc.returncode, verdict
+
+
+def _proc_entries() -> list[tuple[int, str, str]]:
+    out = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            cmd = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            stat = (entry / "stat").read_text()
+            cwd = os.readlink(entry / "cwd")
+        except OSError:
+            continue
+        if stat.split(")")[-1].split()[0] == "Z":
+            continue
+        out.append((int(entry.name), cmd, cwd))
+    return out
+
+
+def no_process_left(run_dir: Path, timeout_s: float = 10.0) -> None:
+    """No arducopter or swarm process with ``run_dir`` in its cwd or argv (bounded wait)."""
+    run = str(run_dir)
+    deadline = time.monotonic() + timeout_s
+    while True:
+        left = [(pid, cmd) for pid, cmd, cwd in _proc_entries()
+                if ("arducopter" in cmd or "swarm.cli" in cmd) and (run in cwd or run in cmd)]
+        if not left:
+            return
+        if time.monotonic() > deadline:
+            pytest.fail(f"processes of {run} left behind: {left}")
+        time.sleep(0.2)
+
+
+def assert_flight_ok(code: int, verdict: dict[str, Any], scenario_r_h_m: float = 0.6) -> None:
+    """Exit 0, links held, min distance >= r_h, nothing lost on the must-not-lose keys."""
+    report = verdict.get("verdict") or {}
+    summary = {k: verdict.get(k) for k in ("exit_code", "links_held", "min_margin_m",
+                                           "failures")}
+    assert code == 0 and verdict["links_held"] is True, summary
+    assert report["min_distance_m"] >= scenario_r_h_m, report["min_distance_m"]
+    lost = {k: v["lost"] for k, v in report["loss"].items()
+            if k.rsplit("/", 1)[-1] in MUST_NOT_LOSE and v["lost"]}
+    assert not lost, lost
+
+
+def yaw_errors_in_flight_deg(mcap: Path) -> list[float]:
+    """|status yaw − the scenario's| (deg) of every status in each agent's flight window."""
+    import math
+
+    from logs._mcapio import open_recording
+    from logs.report import load_flight
+
+    with open_recording(mcap) as rec:
+        fd = load_flight(rec)
+    out = []
+    for agent in fd.ids:
+        want = fd.scenario.agents[fd.scenario.agent_index(agent)].yaw_rad
+        lo, hi = fd.flight_window_ns(agent)
+        t, yaw = fd.yaw[agent]
+        for tt, y in zip(t.tolist(), yaw.tolist(), strict=True):
+            if lo <= tt <= hi:
+                out.append(abs(math.degrees(math.remainder(y - want, math.tau))))
+    return out
