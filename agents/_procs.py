@@ -38,8 +38,9 @@ class Child:
     """One supervised process: ``name`` for messages, its argv and its log file."""
 
     def __init__(self, name: str, argv: Sequence[str], log_path: Path, *,
-                 env: Mapping[str, str] | None = None) -> None:
+                 env: Mapping[str, str] | None = None, cwd: Path | None = None) -> None:
         self.name = name
+        self.cwd = None if cwd is None else Path(cwd)
         self.argv = list(argv)
         self.log_path = Path(log_path)
         self.env = dict(os.environ if env is None else env)
@@ -56,7 +57,7 @@ class Child:
         self._log.flush()
         self.proc = subprocess.Popen(
             self.argv, stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT,
-            env=self.env, start_new_session=True,
+            env=self.env, start_new_session=True, cwd=self.cwd,
         )
         self.started_mono_s = time.monotonic()
         return self

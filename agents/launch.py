@@ -3,6 +3,10 @@
 Processes (each in its own process group, its log in ``<out>/logs/<name>.log``):
 
 - the simulated vehicles (``swarm vehicles``, one process; skipped with ``--mavlink``),
+  or with ``--autopilot arducopter-sitl`` one ArduCopter SITL per UAV (the real firmware,
+  ``bridges/sitl.py``: its own instance number, home at the UAV's start, directory
+  ``<out>/sitl/<agent>/``, the scenario's wind as SIM_WIND_* parameters) and, with
+  ``--position-source uwb``, their simulated UWB tags (``swarm sitl-tags``, one process),
 - one MAVLink bridge per UAV (``swarm bridge mavlink --arm --takeoff ALT``),
 - one agent per UAV (``swarm agent``),
 - the recorder (``swarm record``; skipped with ``--no-record``),
@@ -15,7 +19,8 @@ zenoh's gossip then introduces the peers to each other. With a router (from 8 UA
 the children are zenoh clients of it instead. The launcher's session also
 watches liveliness, ``state`` and ``status`` and sends ``start``/``land`` on ``ctl``.
 
-Sequence: start the recorder, the vehicles, the agents and the bridges; wait until each is
+Sequence: start the SITL instances (if any) and wait until each listens; start the
+recorder, the vehicles, the agents and the bridges; wait until each is
 alive (its liveliness token or 'ready' line; bounded, else an error naming it with its log
 tail); wait until every vehicle is armed and airborne; send ``start``; run the scenario
 duration (simulated seconds; wall time = duration / speed) with a progress bar; send
@@ -94,6 +99,14 @@ ROUTER_MIN_UAVS: Final[int] = 8
 #: How long children get to exit after SIGINT before SIGKILL, s.
 STOP_TIMEOUT_S: Final[float] = 8.0
 RECORDER_STOP_TIMEOUT_S: Final[float] = 30.0
+#: Vehicle back-ends of ``--autopilot``: ``sim`` (``swarm vehicles``) and the real
+#: ArduCopter firmware in SITL (room is left for PX4's SIH).
+AUTOPILOTS: Final[tuple[str, ...]] = ("sim", "arducopter-sitl")
+#: Bounds for SITL: until an instance listens on SERIAL0 (it starts in well under a
+#: second; allow for a loaded machine), and from the bridges being up to all airborne
+#: (ArduCopter's EKF needs ~45 s after boot before GUIDED and arming are allowed).
+SITL_LISTEN_TIMEOUT_S: Final[float] = 30.0
+SITL_TAKEOFF_TIMEOUT_S: Final[float] = 180.0
 MCAP_MAGIC: Final[bytes] = b"\x89MCAP0\r\n"
 
 
@@ -113,7 +126,10 @@ class UpConfig:
     duration_s: scenario time to fly after ``start``, simulated s (None: the scenario's).
     speed: simulated time / wall time. mavlink: agent id -> MAVLink URL of an external
     vehicle (all UAVs or none). position_source: ``uwb`` or ``mavlink`` (None: ``uwb`` in
-    simulation, ``mavlink`` for external vehicles).
+    simulation, ``mavlink`` for external vehicles and SITL). autopilot: one of
+    :data:`AUTOPILOTS`; for ``arducopter-sitl`` the resolved binary, the defaults file
+    (None: SITL's own) and the home heading of every UAV (compass deg; None: each UAV's
+    scenario yaw).
     """
 
     scenario: str = "paper"
@@ -125,6 +141,10 @@ class UpConfig:
     mesh: bool = False
     mavlink: dict[str, str] = field(default_factory=dict)
     position_source: str | None = None
+    autopilot: str = "sim"
+    sitl_binary: Path | None = None
+    sitl_defaults: Path | None = None
+    sitl_heading_deg: float | None = None
     secure: bool = False
     json: bool = False
     start_timeout_s: float | None = None
@@ -190,7 +210,7 @@ class _Proc:
     """A child plus how to tell that it is up."""
 
     child: Child
-    group: str  # "router" | "recorder" | "vehicles" | "agent" | "bridge"
+    group: str  # "router" | "recorder" | "vehicles" | "sitl" | "agent" | "bridge"
     token: str | None = None  # liveliness key it declares, if any
     ready: Callable[[str], bool] | None = None  # 'ready' log-line predicate, if any
 
@@ -224,7 +244,11 @@ class Launch:
         self.duration_s = float(cfg.duration_s if cfg.duration_s is not None
                                 else self.scenario.duration_s)
         self.external = bool(cfg.mavlink)
-        self.position_source = cfg.position_source or ("mavlink" if self.external else "uwb")
+        self.sitl = cfg.autopilot == "arducopter-sitl"
+        self.position_source = cfg.position_source or (
+            "mavlink" if self.external or self.sitl else "uwb")
+        self.sitl_lease: Any = None  # bridges.sitl.InstanceLease while SITL runs
+        self.sitl_specs: list[Any] = []
         stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
         self.out_dir = Path(cfg.out_dir) if cfg.out_dir is not None else Path("runs") / stamp
         self.logs_dir = self.out_dir / "logs"
@@ -329,8 +353,9 @@ class Launch:
         return args
 
     def _add(self, name: str, group: str, argv: list[str], *, token: str | None = None,
-             ready: Callable[[str], bool] | None = None) -> _Proc:
-        proc = _Proc(Child(name, argv, self.logs_dir / f"{name}.log"), group, token, ready)
+             ready: Callable[[str], bool] | None = None, cwd: Path | None = None) -> _Proc:
+        proc = _Proc(Child(name, argv, self.logs_dir / f"{name}.log", cwd=cwd), group, token,
+                     ready)
         self.procs.append(proc)
         return proc
 
@@ -348,7 +373,9 @@ class Launch:
                       # process_alive_key form: wait on its 'ready' line only
                       token=None, ready=_ready_word)
         urls = dict(self.cfg.mavlink)
-        if not self.external:
+        if self.sitl:
+            urls = self._plan_sitl(endpoint)
+        elif not self.external:
             base = free_udp_base(len(self.ids))
             self._add("vehicles", "vehicles",
                       swarm_argv("vehicles", "--scenario", sc, "--base-port", str(base),
@@ -386,9 +413,47 @@ class Launch:
                                  *bridge_speed, *self._bus_args(endpoint, agent)),
                       token=_bridge_key(self.swarm, agent))
 
+    def _plan_sitl(self, endpoint: str) -> dict[str, str]:
+        """One ArduCopter SITL per UAV (and the tags with UWB positions); the bridges' URLs.
+
+        The instance numbers are leased (``bridges.sitl.lease_instances``) until
+        :meth:`_stop_everything` gives them back."""
+        from bridges import sitl
+
+        assert self.cfg.sitl_binary is not None  # config_from_args resolved it
+        self.sitl_lease = sitl.lease_instances(len(self.ids))
+        self.sitl_specs = sitl.plan_instances(
+            self.scenario, binary=Path(self.cfg.sitl_binary), defaults=self.cfg.sitl_defaults,
+            instances=self.sitl_lease.instances, run_dir=self.out_dir,
+            heading_deg=self.cfg.sitl_heading_deg)
+        for spec in self.sitl_specs:
+            spec.write_parm()
+            self._add(f"sitl-{spec.agent}", "sitl", spec.argv(), ready=sitl.ready_line,
+                      cwd=spec.workdir)
+        if self.position_source == "uwb":
+            self._add("sitl-tags", "vehicles",
+                      swarm_argv("sitl-tags", "--scenario", self.cfg.scenario,
+                                 "--instances", ",".join(str(s.instance)
+                                                         for s in self.sitl_specs),
+                                 *self._bus_args(endpoint, "sim")),
+                      token=None, ready=_ready_word)
+        return {spec.agent: spec.bridge_url for spec in self.sitl_specs}
+
     def start_all(self) -> None:
+        # SITL first: each blocks on SERIAL0 until its bridge connects, so it must
+        # listen before the bridges start (bounded; Ctrl-C breaks the wait)
+        sitls = [p for p in self.procs if p.group == "sitl"]
+        for proc in sitls:
+            proc.child.start()
+        deadline = time.monotonic() + SITL_LISTEN_TIMEOUT_S
+        for proc in sitls:
+            assert proc.ready is not None
+            proc.child.wait_line(proc.ready, max(0.1, deadline - time.monotonic()),
+                                 what="did not listen on its SERIAL0 port")
+            if self.interrupted.is_set():
+                raise KeyboardInterrupt
         for proc in self.procs:
-            if proc.group == "router":
+            if proc.group in ("router", "sitl"):
                 continue
             proc.child.start()
 
@@ -598,11 +663,11 @@ class Launch:
         n = len(self.ids)
         start_timeout = self.cfg.start_timeout_s or (30.0 + 1.5 * (2 * n + 2))
         takeoff_timeout = self.cfg.takeoff_timeout_s or (
-            (20.0 + 2.0 * self.scenario.altitude_m) / self.cfg.speed + 15.0
-            if not self.external else 120.0)
+            SITL_TAKEOFF_TIMEOUT_S if self.sitl else 120.0 if self.external else
+            (20.0 + 2.0 * self.scenario.altitude_m) / self.cfg.speed + 15.0)
         land_timeout = self.cfg.land_timeout_s or (
-            (10.0 + 3.0 * self.scenario.altitude_m) / self.cfg.speed + 10.0
-            if not self.external else 120.0)
+            120.0 if self.external or self.sitl else
+            (10.0 + 3.0 * self.scenario.altitude_m) / self.cfg.speed + 10.0)
         previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         proto = "tls" if self.cfg.secure else "tcp"
         port = free_tcp_port()
@@ -638,7 +703,7 @@ class Launch:
             self.ctl = self.bus.publisher(keys.ctl_key(self.swarm), reliable=True)
             self.plan(endpoint)
             self.say(f"starting {len(self.procs)} processes for {n} UAVs "
-                     f"({'external vehicles' if self.external else 'simulated vehicles'}, "
+                     f"({self._backend_text()}, "
                      f"speed {self.cfg.speed:g}x, bus {endpoint}); logs in {self.logs_dir}")
             t0 = time.monotonic()
             self.start_all()
@@ -686,6 +751,12 @@ class Launch:
         self._print_result(verdict, code)
         return code
 
+    def _backend_text(self) -> str:
+        if self.sitl:
+            return (f"ArduCopter SITL instances "
+                    f"{', '.join(str(s.instance) for s in self.sitl_specs)}")
+        return "external vehicles" if self.external else "simulated vehicles"
+
     def _launcher_options(self, *, listen: Sequence[str], connect: Sequence[str]) -> Any:
         from swarm import bus as busmod
 
@@ -700,19 +771,24 @@ class Launch:
     def _stop_everything(self) -> None:
         # Agents, bridges and vehicles first (together), then the recorder so it keeps
         # every last message, then the router; the launcher's session closes last.
-        order = (("agent", "bridge", "vehicles"), ("recorder",), ("router",))
+        # The SITL instances go after their bridges (ArduCopter stops on SIGTERM).
+        order = (("agent", "bridge", "vehicles"), ("sitl",), ("recorder",), ("router",))
         for groups in order:
             children = [p.child for p in self.procs if p.group in groups]
             # the recorder only drains and writes its summary, but on a loaded machine
             # that can take a while: give it longer before SIGKILL
             timeout_s = RECORDER_STOP_TIMEOUT_S if groups == ("recorder",) else STOP_TIMEOUT_S
-            codes = stop_all(children, timeout_s=timeout_s)
+            sig = signal.SIGTERM if groups == ("sitl",) else signal.SIGINT
+            codes = stop_all(children, timeout_s=timeout_s, sig=sig)
             for name, rc in codes.items():
                 if any(f.startswith(f"{name} ") for f in self.failures):
                     continue  # already reported (e.g. it died during start-up)
-                if rc not in (0, None, -signal.SIGINT, 130):
+                if rc not in (0, None, -signal.SIGINT, 130, -sig):
                     self.failures.append(f"{name} exited with code {rc} "
                                          f"(log {self.logs_dir / (name + '.log')})")
+        if self.sitl_lease is not None:
+            self.sitl_lease.release()
+            self.sitl_lease = None
         if self.bus is not None:
             self.bus.close()
             self.bus = None
@@ -796,7 +872,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mavlink", action="append", default=[], metavar="ID=URL",
                    help="fly an external vehicle for this UAV (give it for every UAV)")
     p.add_argument("--position-source", choices=("uwb", "mavlink"), default=None,
-                   help="agents' position source (default: uwb simulated, mavlink external)")
+                   help="agents' position source (default: uwb simulated, mavlink external "
+                   "and SITL)")
+    p.add_argument("--autopilot", choices=AUTOPILOTS, default="sim",
+                   help="vehicle back-end: sim (swarm vehicles, the default) or "
+                   "arducopter-sitl (one ArduCopter SITL per UAV)")
+    p.add_argument("--sitl-binary", metavar="PATH", default=None,
+                   help="the ArduCopter SITL binary (default: $SWARM_SITL_ARDUCOPTER)")
+    p.add_argument("--sitl-defaults", metavar="FILE", default=None,
+                   help="SITL defaults file (default: copter.parm beside the binary, if any)")
+    p.add_argument("--sitl-heading", metavar="DEG", type=float, default=None,
+                   help="every SITL's home heading, compass degrees (default: each UAV's "
+                   "scenario yaw; 0 = facing north)")
     p.add_argument("--secure", action="store_true",
                    help="TLS with mutual authentication and access control (keys in <out>/keys)")
     p.add_argument("--json", action="store_true", help="print the verdict as JSON (last line)")
@@ -817,11 +904,51 @@ def config_from_args(ns: argparse.Namespace) -> UpConfig:
     scenario = load_scenario(ns.scenario)
     mavlink = _parse_mavlink(ns.mavlink, scenario.ids)
     router = ns.router or (not ns.mesh and len(scenario.ids) >= ROUTER_MIN_UAVS)
+    sitl_binary, sitl_defaults = _sitl_args(ns, scenario, mavlink)
     return UpConfig(scenario=ns.scenario, duration_s=ns.duration, speed=ns.speed,
                     out_dir=Path(ns.out) if ns.out else None, record=not ns.no_record,
                     router=router, mesh=ns.mesh, mavlink=mavlink,
-                    position_source=ns.position_source,
+                    position_source=ns.position_source, autopilot=ns.autopilot,
+                    sitl_binary=sitl_binary, sitl_defaults=sitl_defaults,
+                    sitl_heading_deg=ns.sitl_heading,
                     secure=ns.secure, json=ns.json, start_timeout_s=ns.start_timeout)
+
+
+def _sitl_args(ns: argparse.Namespace, scenario: Any,
+               mavlink: dict[str, str]) -> tuple[Path | None, Path | None]:
+    """Check the ``--autopilot``/``--sitl-*`` options; (binary, defaults) for SITL.
+
+    ValueError (bridges.sitl.SitlError) naming the option and what is wrong."""
+    from bridges import sitl
+
+    sitl_opts = [flag for flag, value in (("--sitl-binary", ns.sitl_binary),
+                                          ("--sitl-defaults", ns.sitl_defaults),
+                                          ("--sitl-heading", ns.sitl_heading))
+                 if value is not None]
+    if ns.autopilot != "arducopter-sitl":
+        if sitl_opts:
+            raise sitl.SitlError(f"{', '.join(sitl_opts)} need(s) --autopilot arducopter-sitl")
+        return None, None
+    if mavlink:
+        raise sitl.SitlError("--mavlink flies external vehicles; it excludes --autopilot "
+                             "arducopter-sitl (which starts its own)")
+    if ns.speed != 1.0:
+        # The bridges stamp every state with the wall clock, and the agents take their
+        # filter's, acceleration limit's and leader reference's durations from the stamps
+        # of their samples: at --speedup N the firmware would fly N times faster than the
+        # law thinks (the tags' TDMA slots and the bridges' timeouts too).
+        raise sitl.SitlError(
+            f"--speed {ns.speed:g}: --autopilot arducopter-sitl runs at --speed 1 only "
+            "(SITL's --speedup would scale the firmware's clock, but the bridges stamp "
+            "positions with the wall clock and the agents' filter, limits and leader "
+            "reference run on those stamps)")
+    if ns.sitl_heading is not None:
+        sitl.home_of((0.0, 0.0), 0.0, (0.0, 0.0, 0.0), ns.sitl_heading)  # range check
+    binary = sitl.resolve_binary(ns.sitl_binary)
+    if len(scenario.ids) > sitl.MAX_INSTANCES:
+        raise sitl.SitlError(f"scenario {ns.scenario!r} has {len(scenario.ids)} UAVs; "
+                             f"--autopilot arducopter-sitl runs at most {sitl.MAX_INSTANCES}")
+    return binary, sitl.resolve_defaults(binary, ns.sitl_defaults)
 
 
 def run_up(cfg: UpConfig) -> int:
