@@ -10,7 +10,9 @@ What lives here (the launcher only calls it):
   the numbers N (free ports, a lock file per number, so that parallel runs and tests on
   one machine do not collide);
 - the per-instance parameter file (:func:`wind_params`, :func:`parm_text`): the scenario's
-  ``[wind]`` as SITL's ``SIM_WIND_*`` parameters.
+  ``[wind]`` as SITL's ``SIM_WIND_*`` parameters;
+- ``swarm sitl-tags`` (:func:`tags_main`, :class:`SitlTags`): a simulated Pozyx tag per
+  UAV from its SITL's ground truth, for ``--position-source uwb``.
 
 Ports of instance N (ArduPilot's SITL, see ../shared/sitl/arducopter/README.md): MAVLink
 on TCP ``5760 + 10 N`` (SERIAL0, one client: the bridge), ``5762 + 10 N`` and
@@ -51,6 +53,7 @@ import os
 import random
 import socket
 import tempfile
+import time
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -73,6 +76,8 @@ __all__ = [
     "resolve_binary",
     "resolve_defaults",
     "serial_port",
+    "sim_state_latlon_deg",
+    "tags_main",
     "wind_params",
 ]
 
@@ -380,3 +385,391 @@ def plan_instances(scenario: Any, *, binary: Path, defaults: Path | None,
 def ready_line(line: str) -> bool:
     """True for SITL's line that says SERIAL0 listens (see :data:`READY_WORDS`)."""
     return any(word in line for word in READY_WORDS)
+
+
+# ---------------------------------------------------------------- ground-truth UWB tags
+#: SIM_STATE (108): the simulator's true position (lat_int/lon_int degE7, alt m AMSL) and
+#: velocity (vn, ve, vd m/s): one message has all a tag needs (SIMSTATE, 164, has no
+#: altitude and no velocity).
+SIM_STATE_ID: Final[int] = 108
+#: A tag sample is skipped (not published) when its instance's last truth is older than
+#: this at the slot: the tag would report a position it cannot know.
+MAX_TRUTH_AGE_S: Final[float] = 0.25
+#: TIMESYNC round trips kept per link for the latency estimate (their median / 2).
+_RTT_WINDOW: Final[int] = 15
+_TIMESYNC_PERIOD_S: Final[float] = 1.0
+_RETRY_S: Final[float] = 0.5
+
+
+def sim_state_latlon_deg(msg: Any) -> tuple[float, float]:
+    """Latitude, longitude (deg) of a SIM_STATE message.
+
+    The MAVLink definition has ``lat``/``lon`` as float degrees and the extension fields
+    ``lat_int``/``lon_int`` in degE7. ArduPilot 4.7's SITL sends degE7 in the *float*
+    fields too (measured: ``lat : 372296000.0``), and a float32 of degrees would be
+    0.4-0.7 m coarse here anyway: take ``lat_int``/``lon_int`` when set, else the floats,
+    read as degE7 when they are out of the degree range."""
+    lat_i, lon_i = int(getattr(msg, "lat_int", 0) or 0), int(getattr(msg, "lon_int", 0) or 0)
+    if lat_i or lon_i:
+        return lat_i * 1e-7, lon_i * 1e-7
+    lat, lon = float(msg.lat), float(msg.lon)
+    if abs(lat) > 90.0 or abs(lon) > 180.0:
+        return lat * 1e-7, lon * 1e-7
+    return lat, lon
+
+
+class _SockWriter:
+    """File-like sink for pymavlink: writes each packed packet to a TCP socket."""
+
+    def __init__(self, sock: socket.socket) -> None:
+        self.sock = sock
+
+    def write(self, buf: bytes) -> None:
+        self.sock.sendall(buf)
+
+
+@dataclass
+class Truth:
+    """One ground-truth sample: ``t_mono_ns`` (when it was taken, our CLOCK_MONOTONIC),
+    ``pos_m`` and ``vel_mps`` ((3,) ENU in the scenario frame)."""
+
+    t_mono_ns: int
+    pos_m: Any
+    vel_mps: Any
+
+
+class TruthLink:
+    """SERIAL1 of one SITL instance: its true position as SIM_STATE, and the link latency.
+
+    ``connect`` (non-blocking retries: the port opens only once the bridge is on SERIAL0),
+    then SIM_STATE is asked for with MAV_CMD_SET_MESSAGE_INTERVAL at ``rate_hz`` (again
+    until it streams) and TIMESYNC is sent every second.
+
+    Time stamp of a sample: SIM_STATE carries no time, so a sample is taken to be
+    ``latency`` older than its arrival (CLOCK_MONOTONIC when this process read it), with
+    ``latency`` = median over the last 15 TIMESYNC round trips / 2 (on this machine's
+    loopback 3-9 ms round trips while four SITL ran; the round trip also holds the
+    SITL's time to answer, up to one 400 Hz loop, so this errs on the old side by at most
+    ~1 ms). Arrival times are read per ``recv``: messages batched in one TCP segment share
+    one arrival.
+    """
+
+    def __init__(self, *, index: int, agent: str, host: str, port: int,
+                 origin: tuple[float, float, float], rate_hz: float,
+                 source_system: int = 254) -> None:
+        from bridges._mav import LinkCounters, mavlink2
+
+        self.index = index
+        self.agent = agent
+        self.host = host
+        self.port = port
+        self.origin = origin
+        self.rate_hz = float(rate_hz)
+        self.source_system = int(source_system)
+        self.sock: socket.socket | None = None
+        self.mav: Any = None
+        self._mavlink2 = mavlink2
+        self.counters = LinkCounters()
+        self.target: tuple[int, int] | None = None
+        self.truth: Truth | None = None
+        self.samples = 0
+        self.rtt_ns: list[int] = []
+        self._next_try_mono = 0.0
+        self._next_sync_mono = 0.0
+        self._last_request_mono = -math.inf
+        self.errors: list[str] = []
+
+    @property
+    def connected(self) -> bool:
+        return self.sock is not None
+
+    @property
+    def latency_ns(self) -> int:
+        if not self.rtt_ns:
+            return 0
+        ordered = sorted(self.rtt_ns)
+        return ordered[len(ordered) // 2] // 2
+
+    def try_connect(self, now_mono: float) -> bool:
+        """One bounded connection attempt when due; True once connected."""
+        if self.sock is not None:
+            return True
+        if now_mono < self._next_try_mono:
+            return False
+        self._next_try_mono = now_mono + _RETRY_S
+        try:
+            sock = socket.create_connection((self.host, self.port), timeout=0.5)
+        except OSError:
+            return False
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        sock.setblocking(False)
+        self.sock = sock
+        self.mav = self._mavlink2.MAVLink(_SockWriter(sock), self.source_system, 190)
+        self.mav.robust_parsing = True
+        return True
+
+    def close(self) -> None:
+        if self.sock is not None:
+            with contextlib.suppress(OSError):
+                self.sock.close()
+        self.sock = None
+        self.mav = None
+        self.target = None
+
+    def _drop(self, why: str) -> None:
+        self.errors.append(why)
+        self.close()
+
+    def maintain(self, now_mono: float) -> None:
+        """Ask for SIM_STATE until it streams; TIMESYNC every second."""
+        if self.mav is None or self.target is None:
+            return
+        R = self._mavlink2
+        streaming = self.truth is not None and (
+            time.monotonic_ns() - self.truth.t_mono_ns) < 1e9
+        try:
+            if not streaming and now_mono - self._last_request_mono >= 1.0:
+                self._last_request_mono = now_mono
+                self.mav.command_long_send(self.target[0], self.target[1],
+                                           R.MAV_CMD_SET_MESSAGE_INTERVAL, 0, SIM_STATE_ID,
+                                           1e6 / self.rate_hz, 0, 0, 0, 0, 0)
+            if now_mono >= self._next_sync_mono:
+                self._next_sync_mono = now_mono + _TIMESYNC_PERIOD_S
+                self.mav.timesync_send(0, time.monotonic_ns())
+        except OSError as err:
+            self._drop(f"send: {err}")
+
+    def read(self) -> None:
+        """Read what the socket has and handle each message (arrival = now)."""
+        if self.sock is None:
+            return
+        try:
+            data = self.sock.recv(65536)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError as err:
+            self._drop(f"recv: {err}")
+            return
+        arrival_ns = time.monotonic_ns()
+        if not data:
+            self._drop("SITL closed the connection")
+            return
+        try:
+            msgs = self.mav.parse_buffer(data) or []
+        except (self._mavlink2.MAVError, ValueError, IndexError, TypeError):
+            self.counters.malformed += 1
+            return
+        for msg in msgs:
+            if self.counters.note(msg):
+                try:
+                    self.handle(msg, arrival_ns)
+                except (ValueError, TypeError, ArithmeticError):  # NaN fields and the like
+                    self.counters.malformed += 1
+
+    def handle(self, msg: Any, arrival_ns: int) -> None:
+        import numpy as np
+
+        from bridges._mav import geodetic_to_enu
+
+        kind = msg.get_type()
+        if kind == "HEARTBEAT":
+            if (self.target is None and msg.get_srcComponent() == 1
+                    and msg.autopilot != self._mavlink2.MAV_AUTOPILOT_INVALID):
+                self.target = (msg.get_srcSystem(), 1)
+        elif kind == "TIMESYNC":
+            if msg.tc1 != 0 and 0 < msg.ts1 <= arrival_ns:
+                self.rtt_ns.append(arrival_ns - int(msg.ts1))
+                del self.rtt_ns[:-_RTT_WINDOW]
+        elif kind == "SIM_STATE":
+            lat, lon = sim_state_latlon_deg(msg)
+            pos = geodetic_to_enu(lat, lon, float(msg.alt), self.origin)
+            vel = (float(msg.ve), float(msg.vn), -float(msg.vd))
+            if not all(math.isfinite(c) for c in (*pos, *vel)):
+                raise ValueError("non-finite SIM_STATE")
+            self.truth = Truth(arrival_ns - self.latency_ns, np.array(pos), np.array(vel))
+            self.samples += 1
+
+    def stats(self) -> dict[str, Any]:
+        ordered = sorted(self.rtt_ns)
+        return {"agent": self.agent, "port": self.port, "truth_samples": self.samples,
+                "rtt_ms_median": ordered[len(ordered) // 2] / 1e6 if ordered else None,
+                "rtt_ms_max": ordered[-1] / 1e6 if ordered else None,
+                "received": self.counters.received, "malformed": self.counters.malformed,
+                "errors": self.errors[-3:]}
+
+
+class SitlTags:
+    """The UAVs' simulated UWB tags from their SITL's ground truth (``swarm sitl-tags``).
+
+    The same tag model as ``swarm vehicles``: :class:`swarm.sim.UwbTags` (the TDMA slots
+    and the scenario's ``[noise]``) and :class:`bridges.vehicle.UwbPublisher` (the ``uwb``
+    samples). Tag k's sample at slot time s is its last truth moved on by its velocity to
+    s, plus the tag's noise offset; it is stamped ``t0 + s`` on the epoch clock (``t0``:
+    the wall time at which this process started its schedule). A tag whose truth is
+    missing or older than :data:`MAX_TRUTH_AGE_S` at its slot gives no sample (counted
+    in ``stale``).
+    """
+
+    def __init__(self, scenario: Any, links: Sequence[TruthLink], sink: Any, *,
+                 seed: int | None = None) -> None:
+        import numpy as np
+
+        from bridges.vehicle import UWB_MIN_SLOT_S
+        from swarm.sim import UwbNoise, UwbTags
+
+        if len(links) != len(scenario.agents):
+            raise SitlError(f"{len(scenario.agents)} UAVs but {len(links)} SITL links")
+        rng = np.random.default_rng(scenario.seed if seed is None else seed)
+        self.links = list(links)
+        self.tags = UwbTags(UwbNoise(scenario.noise, rng), len(links), min_slot_s=UWB_MIN_SLOT_S)
+        self.sink = sink
+        self.stale = [0] * len(links)
+        self.published = [0] * len(links)
+        self._t0_mono_ns = time.monotonic_ns()
+        self._t0_epoch_ns = time.time_ns()
+
+    def t_s(self) -> float:
+        return (time.monotonic_ns() - self._t0_mono_ns) / 1e9
+
+    def publish_due(self) -> None:
+        for k, slot_s, offset_m in self.tags.due(self.t_s()):
+            truth = self.links[k].truth
+            slot_mono_ns = self._t0_mono_ns + round(slot_s * 1e9)
+            age_s = None if truth is None else (slot_mono_ns - truth.t_mono_ns) / 1e9
+            if truth is None or age_s is None or age_s > MAX_TRUTH_AGE_S:
+                self.stale[k] += 1
+                continue
+            pos_m = truth.pos_m + truth.vel_mps * age_s + offset_m
+            self.sink(k, self._t0_epoch_ns + round(slot_s * 1e9), pos_m)
+            self.published[k] += 1
+
+    def run(self, stop: Any, *, connect_timeout_s: float,
+            ready: Any = None) -> None:
+        """Serve until ``stop`` is set. SitlError if a link is not up within
+        ``connect_timeout_s`` (naming the UAV and its port)."""
+        import selectors
+
+        deadline = time.monotonic() + connect_timeout_s
+        announced = False
+        poller = selectors.DefaultSelector()
+        registered: dict[int, socket.socket] = {}
+        try:
+            while not stop.is_set():
+                now = time.monotonic()
+                for link in self.links:
+                    if link.sock is None:
+                        if link.index in registered:
+                            with contextlib.suppress(KeyError, ValueError):
+                                poller.unregister(registered.pop(link.index))
+                        if link.try_connect(now):
+                            assert link.sock is not None
+                            poller.register(link.sock, selectors.EVENT_READ, link)
+                            registered[link.index] = link.sock
+                    link.maintain(now)
+                if not announced:
+                    if all(link.truth is not None for link in self.links):
+                        announced = True
+                        if ready is not None:
+                            ready()
+                    elif now > deadline:
+                        late = [f"{lk.agent} (tcp:{lk.host}:{lk.port})" for lk in self.links
+                                if lk.truth is None]
+                        raise SitlError(f"no SIM_STATE within {connect_timeout_s:g} s from "
+                                        f"{', '.join(late)}")
+                self.publish_due()
+                wait_s = min(0.05, max(0.0, self._t0_mono_ns / 1e9
+                                       + self.tags.next_slot_s() - time.monotonic_ns() / 1e9))
+                for key, _mask in poller.select(wait_s):
+                    key.data.read()
+        finally:
+            poller.close()
+            for link in self.links:
+                link.close()
+
+    def stats(self) -> dict[str, Any]:
+        return {"published": self.published, "stale": self.stale,
+                "links": [link.stats() for link in self.links]}
+
+
+def tags_main(argv: Sequence[str] | None = None) -> int:
+    """``swarm sitl-tags``: UWB tags of SITL copters until SIGINT/SIGTERM (exit 1 when a
+    link does not come up, 2 on bad arguments)."""
+    import argparse
+    import json
+    import signal
+    import sys
+    import threading
+
+    p = argparse.ArgumentParser(
+        prog="swarm sitl-tags",
+        description="Simulated UWB tags (the scenario's [noise] and TDMA slots) of ArduCopter "
+        "SITL copters, from each SITL's ground truth (SIM_STATE on its SERIAL1 port).")
+    p.add_argument("--scenario", default="paper", help="scenario name or TOML path")
+    p.add_argument("--instances", required=True, metavar="N,N,...",
+                   help="SITL instance number of each UAV, in scenario order")
+    p.add_argument("--host", default="127.0.0.1", help="the SITLs' host (default %(default)s)")
+    p.add_argument("--connect-timeout", type=float, default=120.0,
+                   help="bound for every link to stream ground truth, s (default %(default)s)")
+    p.add_argument("--seed", type=int, default=None, help="noise seed (default: scenario)")
+    p.add_argument("-v", "--verbose", action="store_true")
+    from swarm.bus import add_bus_arguments
+
+    add_bus_arguments(p)
+    args = p.parse_args(argv)
+    from swarm.cli import setup_logging
+
+    setup_logging(args.verbose)
+    from swarm.bus import Bus, BusError, options_from_args
+    from swarm.config import ConfigError, load_scenario
+
+    prog = "swarm sitl-tags"
+    try:
+        scenario = load_scenario(args.scenario)
+        try:
+            instances = [int(w) for w in args.instances.split(",")]
+        except ValueError as err:
+            raise SitlError(f"--instances {args.instances!r}: expected N,N,... ({err})") from err
+        if len(instances) != len(scenario.agents):
+            raise SitlError(f"--instances: {len(instances)} numbers for "
+                            f"{len(scenario.agents)} UAVs")
+        if not (args.connect_timeout > 0):
+            raise SitlError(f"--connect-timeout must be > 0, got {args.connect_timeout}")
+        opts = options_from_args(args)
+    except (ConfigError, ValueError) as err:
+        print(f"{prog}: {err}", file=sys.stderr)
+        return 2
+    origin = (scenario.origin.lat_deg, scenario.origin.lon_deg, scenario.origin.alt_m)
+    links = [TruthLink(index=k, agent=a.id, host=args.host, port=serial_port(n, 1),
+                       origin=origin, rate_hz=scenario.noise.rate_hz)
+             for k, (a, n) in enumerate(zip(scenario.agents, instances, strict=True))]
+    stop = threading.Event()
+
+    def _on_signal(signum: int, frame: Any) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, _on_signal)
+    signal.signal(signal.SIGTERM, _on_signal)
+    try:
+        bus = Bus.open(opts)
+    except BusError as err:
+        print(f"{prog}: {err}", file=sys.stderr)
+        return 1
+    try:
+        from bridges.vehicle import UwbPublisher
+
+        tags = SitlTags(scenario, links, UwbPublisher(bus, scenario), seed=args.seed)
+
+        def _ready() -> None:
+            print(f"ready sitl-tags {','.join(str(n) for n in instances)} "
+                  f"rate {scenario.noise.rate_hz:g} Hz", flush=True)
+
+        try:
+            tags.run(stop, connect_timeout_s=args.connect_timeout, ready=_ready)
+        except SitlError as err:
+            print(f"{prog}: {err}", file=sys.stderr)
+            return 1
+        finally:
+            print(json.dumps({"sitl_tags": tags.stats()}), flush=True)
+    finally:
+        bus.close()
+    return 0

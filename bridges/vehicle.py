@@ -92,7 +92,7 @@ from bridges._mav import (
 
 log = logging.getLogger("swarm.vehicles")
 
-__all__ = ["Fleet", "SimVehicle", "VehicleParams", "main", "vehicle_port"]
+__all__ = ["Fleet", "SimVehicle", "UwbPublisher", "VehicleParams", "main", "vehicle_port"]
 
 DEFAULT_BASE_PORT: Final[int] = 5760
 PORT_STRIDE: Final[int] = 10
@@ -616,6 +616,31 @@ def _kernel_stamp_ns(ancdata: list[tuple[int, int, bytes]]) -> int | None:
     return None
 
 
+class UwbPublisher:
+    """The tags' ``uwb`` samples onto the bus: call it as ``sink(index, t_ns, pos_m)``.
+
+    One publisher per UAV (scenario order) on ``swarm/<swarm>/<agent>/uwb``, with the bus's
+    policy for uwb (reliable, blocking: the recording must hold every sample the agents
+    stepped on, for ``swarm replay --verify``); ``seq`` counts per tag from 1; ``err_m`` is
+    the scenario's σ. Shared by ``swarm vehicles`` and ``swarm sitl-tags``.
+    """
+
+    def __init__(self, bus: Any, scenario: Any) -> None:
+        from swarm.keys import agent_key
+
+        self.ids = scenario.ids
+        self.pubs = [bus.publisher(agent_key(scenario.swarm, a, "uwb")) for a in self.ids]
+        self.seqs = [0] * len(self.ids)
+        self.err_m = float(scenario.noise.sigma_m)
+
+    def __call__(self, index: int, t_ns: int, pos_m: np.ndarray) -> None:
+        from swarm.messages import Uwb
+
+        self.seqs[index] += 1
+        self.pubs[index].put(Uwb(agent=self.ids[index], t_ns=int(t_ns), seq=self.seqs[index],
+                                 pos_m=tuple(float(c) for c in pos_m), err_m=self.err_m))
+
+
 class Fleet:
     """The scenario's vehicles on their UDP sockets, paced against the wall clock.
 
@@ -642,10 +667,10 @@ class Fleet:
         tick_hz: float = 100.0,
         signing_key: bytes | None = None,
         trace: IO[str] | None = None,
-        uwb_sink: Callable[[int, np.ndarray, np.ndarray], None] | None = None,
+        uwb_sink: Callable[[int, int, np.ndarray], None] | None = None,
         seed: int | None = None,
     ) -> None:
-        from swarm.sim import UwbNoise, WindModel
+        from swarm.sim import UwbNoise, UwbTags, WindModel
 
         if not speed > 0:
             raise ValueError(f"speed: must be > 0, got {speed}")
@@ -688,21 +713,12 @@ class Fleet:
         self.ports = [s.getsockname()[1] for s in self.socks]
         self._t0_mono = time.monotonic()
         self.t_sim_s = 0.0
-        # UWB round: the noise of all tags is drawn at the round's start, so a seed gives
-        # the same noise sequence whatever the slot timing; tag k is sampled at its slot
-        self._uwb_round_s = 0.0
-        self._uwb_next_round_s = 0.0
-        self._uwb_k = len(self.vehicles)  # next tag of the round; n = round done
-        self._uwb_offset_m = np.zeros((len(self.vehicles), 3))
-        self._uwb_valid = np.zeros(len(self.vehicles), dtype=bool)
-        # tags that share a slot: slots no closer than UWB_MIN_SLOT_S of wall time (16
-        # tags at 50 Hz: 8 slots of 2 tags, 2.5 ms apart; each slot is a wake-up here)
-        rate = float(scenario.noise.rate_hz)
-        n = len(self.vehicles)
-        self._uwb_on = uwb_sink is not None and rate > 0 and n > 0
-        self._uwb_period_s = 1.0 / rate if rate > 0 else math.inf
-        self._uwb_slot_dt_s = self._uwb_period_s / max(n, 1)  # between tag k and k + 1
-        self._uwb_group = max(1, math.ceil(UWB_MIN_SLOT_S * self.speed * n * rate - 1e-9))
+        # the tags' TDMA rounds (swarm.sim.UwbTags); slots no closer than UWB_MIN_SLOT_S of
+        # wall time (16 tags at 50 Hz: 8 slots of 2 tags, 2.5 ms apart; each slot is a
+        # wake-up here)
+        self.tags = (UwbTags(self.noise, len(self.vehicles),
+                             min_slot_s=UWB_MIN_SLOT_S * self.speed)
+                     if uwb_sink is not None and self.vehicles else None)
         self._t0_epoch_ns = time.time_ns()
 
     def _trace(self, rec: dict[str, Any]) -> None:
@@ -773,12 +789,7 @@ class Fleet:
 
     def _uwb_slot_s(self) -> float | None:
         """Simulated time of the next UWB tag slot (None: no UWB)."""
-        if not self._uwb_on:
-            return None
-        if self._uwb_k >= len(self.vehicles):
-            return self._uwb_next_round_s
-        slot = self._uwb_k - self._uwb_k % self._uwb_group
-        return self._uwb_round_s + slot * self._uwb_slot_dt_s
+        return None if self.tags is None else self.tags.next_slot_s()
 
     def _uwb(self, t_s: float) -> None:
         """Send every tag sample whose slot is due by simulated time ``t_s``.
@@ -786,25 +797,12 @@ class Fleet:
         A tag between physics ticks is where its last tick's velocity takes it (at most
         one tick of extrapolation: 10 ms of simulated time as ``swarm up`` runs the fleet).
         """
-        n = len(self.vehicles)
-        while (slot_s := self._uwb_slot_s()) is not None and slot_s <= t_s:
-            if self._uwb_k >= n:
-                self._uwb_round_s = slot_s
-                # after a stall the next round starts now: late samples, not a burst
-                self._uwb_next_round_s = max(slot_s + self._uwb_period_s, t_s)
-                true_pos = np.array([v.pos_m for v in self.vehicles])
-                pos, valid = self.noise.sample(true_pos)
-                self._uwb_offset_m = pos - true_pos
-                self._uwb_valid = np.asarray(valid, dtype=bool)
-                self._uwb_k = 0
-                continue
-            k = self._uwb_k
-            self._uwb_k += 1
-            if not self._uwb_valid[k]:
-                continue
+        if self.tags is None:
+            return
+        assert self.uwb_sink is not None  # no tags without a sink
+        for k, slot_s, offset_m in self.tags.due(t_s):
             v = self.vehicles[k]
-            pos_m = v.pos_m + v.vel_mps * (slot_s - self.t_sim_s) + self._uwb_offset_m[k]
-            assert self.uwb_sink is not None  # _uwb_slot_s is None without one
+            pos_m = v.pos_m + v.vel_mps * (slot_s - self.t_sim_s) + offset_m
             self.uwb_sink(k, self._t0_epoch_ns + round(slot_s * 1e9), pos_m)
 
     def run(self, stop: threading.Event, *, ready: Callable[[], None] | None = None) -> None:
@@ -926,21 +924,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         uwb_sink = None
         if not args.no_uwb:
             from swarm.bus import Bus, options_from_args
-            from swarm.keys import agent_key
-            from swarm.messages import Uwb
 
             bus = Bus.open(options_from_args(args))
-            ids = scenario.ids
-            # the bus's policy for uwb (reliable, blocking): the recording must hold every
-            # sample the agents stepped on, for `swarm replay --verify`
-            pubs = [bus.publisher(agent_key(scenario.swarm, a, "uwb")) for a in ids]
-            seqs = [0] * len(ids)
-            err_m = float(scenario.noise.sigma_m)
-
-            def uwb_sink(i: int, t_ns: int, pos_m: np.ndarray) -> None:
-                seqs[i] += 1
-                pubs[i].put(Uwb(agent=ids[i], t_ns=t_ns, seq=seqs[i],
-                                pos_m=tuple(float(c) for c in pos_m), err_m=err_m))
+            uwb_sink = UwbPublisher(bus, scenario)
 
         try:
             fleet = Fleet(scenario, params=params, base_port=args.base_port, host=args.host,

@@ -19,6 +19,8 @@ _COMMANDS: dict[str, tuple[str, str, str]] = {
     "up": ("agents.launch", "main", "run a whole swarm on this machine, record and report"),
     "monitor": ("agents.monitor", "main", "ground-station live view"),
     "vehicles": ("bridges.vehicle", "main", "simulated MAVLink vehicles (and their UWB tags)"),
+    "sitl-tags": ("bridges.sitl", "tags_main",
+                  "simulated UWB tags of ArduCopter SITL copters, from SITL's ground truth"),
     "record": ("logs.recorder", "main", "record the swarm's traffic to MCAP"),
     "replay": ("logs.replay", "main", "replay an MCAP recording onto zenoh, or --verify it"),
     "report": ("logs.report", "main", "figures and a verdict from an MCAP recording"),

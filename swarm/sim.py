@@ -243,6 +243,65 @@ class UwbNoise:
         return out, valid
 
 
+class UwbTags:
+    """The TDMA schedule of n UWB tags sharing one channel, and their noise.
+
+    Tags range in turn, as Pozyx tags polling one after another do: round r starts at
+    ``t_r`` (period ``1/rate_hz``); tag k of n is sampled at ``t_r + s(k)·Δ`` with
+    ``Δ = 1/(n·rate_hz)`` and ``s(k) = k − k mod g``: tags closer than ``min_slot_s``
+    share the slot of the first of their group of ``g = ⌈min_slot_s·n·rate_hz⌉``.
+    The noise offsets of all n tags (:class:`UwbNoise` applied to zeros: N(0, σ²) per
+    axis, NLOS bias, dropouts) are drawn at the round's start, so a seed gives the same
+    noise sequence whatever the slot timing. After a stall the next round starts at the
+    time of the call (late samples, not a burst).
+
+    The caller owns the true positions: :meth:`due` says which tags are due by ``t_s``
+    (a time on the caller's clock, s, non-decreasing), each as ``(k, slot_s, offset_m)``,
+    and the sample is the tag's true position at ``slot_s`` plus ``offset_m`` ((3,) ENU,
+    m). Used by ``swarm vehicles`` (simulated truth) and ``swarm sitl-tags`` (SITL's).
+    """
+
+    def __init__(self, noise: UwbNoise, n: int, *, min_slot_s: float = 0.0) -> None:
+        if n < 1:
+            raise SimError(f"uwb tags: need n >= 1, got {n}")
+        if not (min_slot_s >= 0 and math.isfinite(min_slot_s)):
+            raise SimError(f"uwb tags: min_slot_s must be >= 0, got {min_slot_s}")
+        self.noise = noise
+        self.n = int(n)
+        self.period_s = 1.0 / noise.rate_hz
+        self.slot_dt_s = self.period_s / self.n  # between tag k and k + 1
+        self.group = max(1, math.ceil(min_slot_s * self.n * noise.rate_hz - 1e-9))
+        self._round_s = 0.0
+        self._next_round_s = 0.0
+        self._k = self.n  # next tag of the round; n = round done
+        self._offset_m = np.zeros((self.n, 3))
+        self._valid = np.zeros(self.n, dtype=bool)
+
+    def next_slot_s(self) -> float:
+        """Time of the next slot (the next round's start when this round is done), s."""
+        if self._k >= self.n:
+            return self._next_round_s
+        return self._round_s + (self._k - self._k % self.group) * self.slot_dt_s
+
+    def due(self, t_s: float) -> list[tuple[int, float, np.ndarray]]:
+        """Every valid tag sample due by ``t_s``: ``[(k, slot_s, offset_m (3,)), ...]``."""
+        out: list[tuple[int, float, np.ndarray]] = []
+        while (slot_s := self.next_slot_s()) <= t_s:
+            if self._k >= self.n:
+                self._round_s = slot_s
+                self._next_round_s = max(slot_s + self.period_s, float(t_s))
+                offset, valid = self.noise.sample(np.zeros((self.n, 3)))
+                self._offset_m = offset
+                self._valid = np.asarray(valid, dtype=bool)
+                self._k = 0
+                continue
+            k = self._k
+            self._k += 1
+            if self._valid[k]:
+                out.append((k, slot_s, self._offset_m[k]))
+        return out
+
+
 # -------------------------------------------------------------------- set-up
 
 

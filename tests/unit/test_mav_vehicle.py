@@ -214,7 +214,7 @@ def test_uwb_tags_range_in_turn_two_per_slot(fleet16) -> None:
 
     fleet, got = fleet16
     rate = fleet.scenario.noise.rate_hz
-    assert rate == 50.0 and fleet._uwb_group == 2  # 16 tags x 50 Hz: 1.25 ms < 2 ms apart
+    assert rate == 50.0 and fleet.tags.group == 2  # 16 tags x 50 Hz: 1.25 ms < 2 ms apart
     for v in fleet.vehicles:
         v.vel_mps = np.array([1.0, 0.0, 0.0])
     # 1 ms steps for 3 periods of 20 ms, as the run loop's wake-ups would be
@@ -248,6 +248,6 @@ def test_uwb_slots_widen_with_speed_and_hold_one_tag_of_few(fleet16) -> None:
         fleet = Fleet(scenario, params=VehicleParams(), base_port=free_udp_base(n), speed=speed,
                       uwb_sink=lambda *_: None)
         try:
-            assert fleet._uwb_group == want, (n, speed)
+            assert fleet.tags.group == want, (n, speed)
         finally:
             fleet.close()
