@@ -156,10 +156,15 @@ class WindConfig:
     """Gusty wind as a velocity disturbance, scaled by what the velocity loop leaves.
 
     The vehicle sees ``rejection × wind``: with gusts up to 4.5 m/s and rejection 0.11
-    about 0.5 m/s peak remains. ``shared_fraction`` of the gust is common to the whole
-    formation: gusts are coherent over tens to hundreds of metres, far more than the
-    paper's 14 m formation, so most of a gust hits every UAV alike; the rest is local
-    turbulence, independent per vehicle.
+    about 0.5 m/s peak remains. ``mean_mps`` is the mean wind (ENU, the direction it
+    blows to); ``gust_max_mps`` the peak speed, mean included (so >= |mean_mps|; the
+    gusts' σ per axis is gust_max/3, their correlation time ``correlation_s``). On
+    ArduCopter SITL the same fields become SIM_WIND_SPD/DIR/TURB, unscaled by
+    ``rejection`` (the firmware's own loop rejects the wind there; mapping and what it
+    does not reproduce in ``bridges/sitl.py``). ``shared_fraction`` of the gust is
+    common to the whole formation: gusts are coherent over tens to hundreds of metres,
+    far more than the paper's 14 m formation, so most of a gust hits every UAV alike; the
+    rest is local turbulence, independent per vehicle.
     """
 
     gust_max_mps: float = 0.0
@@ -579,6 +584,13 @@ def parse_scenario(text: str, *, source: str = "<string>", force: bool = False) 
         shared_fraction=wt.number("shared_fraction", 0.9, _within(0, 1)),
     )
     wt.finish()
+    mean_speed = math.hypot(*wind.mean_mps)
+    if mean_speed > wind.gust_max_mps:
+        # the simulator clips the wind speed at gust_max_mps (and has no wind at all when
+        # it is 0), while SITL would fly the mean: one wind for both needs peak >= mean
+        raise ConfigError(source, "wind.gust_max_mps",
+                          f"is the peak wind speed, mean included: must be >= |mean_mps| = "
+                          f"{mean_speed:g} m/s, got {wind.gust_max_mps:g}")
 
     flt = root.table("filter")
     filter_tau_s = flt.number("tau_s", 0.2, _non_negative)
