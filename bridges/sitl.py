@@ -1,0 +1,775 @@
+"""ArduCopter SITL as a vehicle backend of ``swarm up`` (``--autopilot arducopter-sitl``).
+
+What lives here (the launcher only calls it):
+
+- the binary and its defaults: :func:`resolve_binary` (``--sitl-binary`` or the
+  ``SWARM_SITL_ARDUCOPTER`` variable), :func:`resolve_defaults` (``copter.parm`` beside the
+  binary unless ``--sitl-defaults``);
+- one instance per UAV: :func:`plan_instances` gives each UAV a :class:`SitlSpec` (its
+  instance number ``-I N``, sysid, home, directory and argv); :func:`lease_instances` picks
+  the numbers N (free ports, a lock file per number, so that parallel runs and tests on
+  one machine do not collide);
+- the per-instance parameter file (:func:`wind_params`, :func:`parm_text`): the scenario's
+  ``[wind]`` as SITL's ``SIM_WIND_*`` parameters;
+- ``swarm sitl-tags`` (:func:`tags_main`, :class:`SitlTags`): a simulated Pozyx tag per
+  UAV from its SITL's ground truth, for ``--position-source uwb``.
+
+Ports of instance N (ArduPilot's SITL, see ../shared/sitl/arducopter/README.md): MAVLink
+on TCP ``5760 + 10 N`` (SERIAL0, one client: the bridge), ``5762 + 10 N`` and
+``5763 + 10 N`` (SERIAL1/2: the ground-truth tags use SERIAL1), and UDP ``5500 + 10 N``
+to ``5505 + 10 N`` for its simulator's RC input and viewer outputs; it binds them on every
+interface. SERIAL0 blocks the whole SITL until a client connects ("Waiting for
+connection"); SERIAL1 and 2 open only after that.
+
+Wind mapping (the scenario's :class:`swarm.config.WindConfig` -> SITL):
+
+=================  ==========================================================================
+``SIM_WIND_SPD``   ``|mean_mps|``: the mean wind, m/s, *not* scaled by ``rejection`` (SITL
+                   blows the air at the airframe; ArduCopter's own loop does the rejecting
+                   that ``rejection`` stands for in ``swarm vehicles`` and the batch simulator)
+``SIM_WIND_DIR``   the bearing the mean wind comes FROM, degrees true:
+                   ``atan2(-mean_e, -mean_n)`` mod 360 (a wind blowing east comes from 270)
+``SIM_WIND_TURB``  ``sqrt(2) * gust_max_mps / 3``: the same per-axis variance as the
+                   simulator's gusts (σ = gust_max/3 per axis). SITL's turbulence is a
+                   signed speed of standard deviation ``SIM_WIND_TURB`` (an IIR filter,
+                   ~40 ms) along an azimuth drawn afresh at every physics step, so its
+                   per-axis variance is TURB²/2, but its spectrum is close to white: it
+                   does not reproduce the simulator's correlation time ``correlation_s``
+                   nor ``shared_fraction`` (every instance draws its own), and it moves a
+                   copter far less than gusts of the same variance with a 3 s correlation.
+``SIM_WIND_TC``    1 s: how fast SITL's mean wind follows a change of SPD/DIR (the wind of
+                   a scenario is constant; this only ramps it in after boot)
+``SIM_WIND_T``     1: the full speed at every altitude (SITL's default square-root profile
+                   gives only ~29 % of SIM_WIND_SPD at 5 m)
+=================  ==========================================================================
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import math
+import os
+import random
+import socket
+import tempfile
+import time
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any, Final
+
+__all__ = [
+    "DEFAULTS_NAME",
+    "MAX_INSTANCES",
+    "SITL_ENV",
+    "Home",
+    "InstanceLease",
+    "SitlError",
+    "SitlSpec",
+    "compass_heading_deg",
+    "home_of",
+    "instance_ports",
+    "lease_instances",
+    "parm_text",
+    "plan_instances",
+    "resolve_binary",
+    "resolve_defaults",
+    "serial_port",
+    "sim_state_latlon_deg",
+    "tags_main",
+    "wind_params",
+]
+
+#: Environment variable naming the ArduCopter SITL binary (``--sitl-binary`` wins).
+SITL_ENV: Final[str] = "SWARM_SITL_ARDUCOPTER"
+#: The defaults file looked for beside the binary (ArduPilot's autotest copter defaults).
+DEFAULTS_NAME: Final[str] = "copter.parm"
+#: ``swarm up`` uses instance numbers 0 .. MAX_INSTANCES - 1 (others are left to tools
+#: and engineers running SITL by hand on the same machine).
+MAX_INSTANCES: Final[int] = 20
+SERIAL0_BASE: Final[int] = 5760
+INSTANCE_STRIDE: Final[int] = 10
+#: TCP ports of instance 0 (SERIAL0, SERIAL1, SERIAL2) and its simulator's UDP ports.
+_TCP_PORTS: Final[tuple[int, ...]] = (5760, 5762, 5763)
+_UDP_PORTS: Final[tuple[int, ...]] = (5500, 5501, 5502, 5503, 5504, 5505)
+#: SITL's line once SERIAL0 listens (it then waits for the bridge to connect).
+READY_WORDS: Final[tuple[str, ...]] = ("Waiting for connection", "SERIAL0 on TCP port")
+#: SIM_WIND_TC written for a scenario's (constant) wind, s: see the module docstring.
+WIND_TC_S: Final[float] = 1.0
+
+
+class SitlError(ValueError):
+    """Bad SITL set-up (binary, defaults file, heading, instances); names what is wrong."""
+
+
+# ---------------------------------------------------------------- binary and defaults
+def resolve_binary(flag: str | None, env: Mapping[str, str] | None = None) -> Path:
+    """The SITL binary: ``--sitl-binary`` if given, else ``$SWARM_SITL_ARDUCOPTER``.
+
+    Raises SitlError naming the flag and the variable when neither is set, or when the
+    file does not exist or is not executable."""
+    env = os.environ if env is None else env
+    if flag:
+        where, value = "--sitl-binary", flag
+    elif env.get(SITL_ENV):
+        where, value = SITL_ENV, env[SITL_ENV]
+    else:
+        raise SitlError("--autopilot arducopter-sitl needs the ArduCopter SITL binary: give "
+                        f"--sitl-binary PATH or set {SITL_ENV} (neither is set)")
+    path = Path(value).expanduser()
+    if not path.is_file():
+        raise SitlError(f"{where}: no such file {str(path)!r} (the ArduCopter SITL binary; "
+                        f"give --sitl-binary PATH or set {SITL_ENV})")
+    if not os.access(path, os.X_OK):
+        raise SitlError(f"{where}: {str(path)!r} is not executable (chmod +x it, or give "
+                        f"another with --sitl-binary PATH or {SITL_ENV})")
+    return path.resolve()
+
+
+def resolve_defaults(binary: Path, flag: str | None) -> Path | None:
+    """The defaults file: ``--sitl-defaults FILE``, else ``copter.parm`` beside the binary
+    if it exists, else None (SITL's built-in defaults). SitlError for a missing FILE."""
+    if flag:
+        path = Path(flag).expanduser()
+        if not path.is_file():
+            raise SitlError(f"--sitl-defaults: no such file {str(path)!r}")
+        return path.resolve()
+    beside = binary.parent / DEFAULTS_NAME
+    return beside.resolve() if beside.is_file() else None
+
+
+# ---------------------------------------------------------------- homes
+@dataclass(frozen=True)
+class Home:
+    """SITL's ``--home``: WGS-84 latitude/longitude (deg), altitude (m AMSL), heading
+    (degrees clockwise from true north, the compass heading the copter boots facing)."""
+
+    lat_deg: float
+    lon_deg: float
+    alt_m: float
+    heading_deg: float
+
+    def arg(self) -> str:
+        """``LAT,LON,ALT,HEADING`` (8 decimals of a degree: ~1 mm)."""
+        return (f"{self.lat_deg:.8f},{self.lon_deg:.8f},{self.alt_m:.3f},"
+                f"{self.heading_deg:.2f}")
+
+
+def compass_heading_deg(yaw_enu_rad: float) -> float:
+    """ENU yaw (rad, counter-clockwise from east) -> compass heading (deg, clockwise from
+    north) in [0, 360): ``(90 - degrees(yaw)) mod 360``. Yaw 0 (east) is heading 90."""
+    heading = (90.0 - math.degrees(float(yaw_enu_rad))) % 360.0
+    return 0.0 if heading >= 360.0 - 1e-9 else heading  # -1e-15 % 360 is 360.0
+
+
+def home_of(start_pos_m: Sequence[float], yaw_enu_rad: float,
+            origin: tuple[float, float, float], heading_deg: float | None = None) -> Home:
+    """Home of a UAV that starts on the ground at ENU ``start_pos_m`` ((2,) or (3,), m, in
+    the scenario frame at geodetic ``origin`` = (lat deg, lon deg, alt m)), facing
+    ``heading_deg`` (compass) or, when None, its scenario yaw ``yaw_enu_rad``."""
+    from bridges._mav import enu_to_geodetic
+
+    if heading_deg is None:
+        heading_deg = compass_heading_deg(yaw_enu_rad)
+    elif not (math.isfinite(heading_deg) and 0.0 <= heading_deg < 360.0):
+        raise SitlError(f"--sitl-heading: expected degrees in [0, 360), got {heading_deg}")
+    east, north = float(start_pos_m[0]), float(start_pos_m[1])
+    lat, lon, alt = enu_to_geodetic((east, north, 0.0), origin)
+    return Home(lat, lon, alt, float(heading_deg))
+
+
+# ---------------------------------------------------------------- instances and ports
+def serial_port(instance: int, serial: int = 0) -> int:
+    """TCP port of SERIAL``serial`` (0, 1, 2) of instance ``instance``: 5760/5762/5763 +
+    10 N."""
+    if serial not in (0, 1, 2):
+        raise SitlError(f"SITL serial ports are 0, 1, 2, not {serial}")
+    return _TCP_PORTS[serial] + INSTANCE_STRIDE * int(instance)
+
+
+def instance_ports(instance: int) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """(TCP ports, UDP ports) instance ``instance`` binds (see the module docstring)."""
+    off = INSTANCE_STRIDE * int(instance)
+    return tuple(p + off for p in _TCP_PORTS), tuple(p + off for p in _UDP_PORTS)
+
+
+def _ports_free(instance: int) -> bool:
+    """True when every port of ``instance`` can be bound on all interfaces now (SITL
+    binds 0.0.0.0, so a port taken on any address counts as taken)."""
+    tcp, udp = instance_ports(instance)
+    for kind, ports in ((socket.SOCK_STREAM, tcp), (socket.SOCK_DGRAM, udp)):
+        for port in ports:
+            with socket.socket(socket.AF_INET, kind) as sock:
+                try:
+                    sock.bind(("0.0.0.0", port))
+                except OSError:
+                    return False
+    return True
+
+
+class InstanceLease:
+    """Instance numbers held for one run: one ``flock``ed file per number in ``lock_dir``.
+
+    The lock keeps a second launcher from picking a number between our port check and
+    the SITL binding its ports; the kernel drops it when the process ends, however it
+    ends. :meth:`release` (or the context manager) gives the numbers back.
+    """
+
+    def __init__(self, instances: Sequence[int], files: Sequence[IO[bytes]]) -> None:
+        self.instances = tuple(int(i) for i in instances)
+        self._files = list(files)
+
+    def release(self) -> None:
+        for f in self._files:
+            with contextlib.suppress(OSError):
+                fcntl.flock(f, fcntl.LOCK_UN)
+            f.close()
+        self._files = []
+
+    def __enter__(self) -> InstanceLease:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
+
+
+def default_lock_dir() -> Path:
+    return Path(tempfile.gettempdir()) / "fovswarm-sitl-instances"
+
+
+def lease_instances(count: int, *, limit: int = MAX_INSTANCES, lock_dir: Path | None = None,
+                    rng: random.Random | None = None,
+                    exclude: Iterable[int] = ()) -> InstanceLease:
+    """Pick ``count`` instance numbers in [0, limit) whose ports are free and whose lock
+    files no one else holds, scanning from a random start (so that parallel launches
+    try different numbers first).
+
+    Raises SitlError when fewer than ``count`` are free (naming how many were)."""
+    if count < 1:
+        raise SitlError(f"need at least one SITL instance, got {count}")
+    if count > limit:
+        raise SitlError(f"{count} UAVs but only {limit} SITL instance numbers (0-{limit - 1})")
+    lock_dir = default_lock_dir() if lock_dir is None else Path(lock_dir)
+    lock_dir.mkdir(parents=True, exist_ok=True)
+    rng = rng or random.Random()
+    skip = {int(i) for i in exclude}
+    start = rng.randrange(limit)
+    got: list[int] = []
+    files: list[IO[bytes]] = []
+    for k in range(limit):
+        n = (start + k) % limit
+        if n in skip:
+            continue
+        f = open(lock_dir / f"instance-{n}.lock", "wb")  # noqa: SIM115 - kept for the lease
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            f.close()
+            continue
+        if not _ports_free(n):
+            fcntl.flock(f, fcntl.LOCK_UN)
+            f.close()
+            continue
+        got.append(n)
+        files.append(f)
+        if len(got) == count:
+            return InstanceLease(got, files)
+    InstanceLease(got, files).release()
+    raise SitlError(f"only {len(got)} of the {count} SITL instances needed are free among "
+                    f"0-{limit - 1} (their TCP 5760/5762/5763 + 10 N or UDP 5500-5505 + 10 N "
+                    "ports are in use, or another swarm up holds them)")
+
+
+# ---------------------------------------------------------------- wind and parm files
+def wind_params(wind: Any) -> dict[str, float]:
+    """The scenario's ``[wind]`` (a :class:`swarm.config.WindConfig`) as SITL parameters
+    (see the module docstring for the mapping and what it does not reproduce)."""
+    east, north = float(wind.mean_mps[0]), float(wind.mean_mps[1])
+    speed = math.hypot(east, north)
+    from_deg = math.degrees(math.atan2(-east, -north)) % 360.0 if speed > 0 else 0.0
+    turb = math.sqrt(2.0) * float(wind.gust_max_mps) / 3.0
+    return {
+        "SIM_WIND_SPD": round(speed, 4),
+        "SIM_WIND_DIR": round(from_deg, 3),
+        "SIM_WIND_TURB": round(turb, 4),
+        "SIM_WIND_TC": WIND_TC_S,
+        "SIM_WIND_T": 1.0,
+    }
+
+
+def parm_text(params: Mapping[str, float], *, comment: str = "") -> str:
+    """A MAVProxy/ArduPilot ``.parm`` file: ``NAME VALUE`` per line, ``#`` comments."""
+    lines = [f"# {line}" for line in comment.splitlines()] if comment else []
+    for name, value in params.items():
+        if not name or not name.replace("_", "").isalnum() or not name.isupper():
+            raise SitlError(f"parameter name {name!r}: expected upper-case letters, digits, _")
+        if not math.isfinite(float(value)):
+            raise SitlError(f"parameter {name}: value {value!r} is not finite")
+        lines.append(f"{name} {float(value):g}")
+    return "\n".join(lines) + "\n"
+
+
+# ---------------------------------------------------------------- instance specs
+@dataclass(frozen=True)
+class SitlSpec:
+    """One UAV's SITL instance: what to run, where, and how to reach it."""
+
+    agent: str
+    index: int  # 0-based UAV index in scenario order
+    instance: int  # -I N
+    home: Home
+    workdir: Path  # <run dir>/sitl/<agent>/ (eeprom.bin, logs/)
+    binary: Path
+    defaults: Path | None
+    params: tuple[tuple[str, float], ...]
+
+    @property
+    def sysid(self) -> int:
+        return self.index + 1
+
+    @property
+    def parm_path(self) -> Path:
+        return self.workdir / "swarm.parm"
+
+    @property
+    def bridge_url(self) -> str:
+        """The bridge's pymavlink URL: SERIAL0."""
+        return f"tcp:127.0.0.1:{serial_port(self.instance, 0)}"
+
+    @property
+    def truth_url(self) -> str:
+        """The ground-truth tags' pymavlink URL: SERIAL1."""
+        return f"tcp:127.0.0.1:{serial_port(self.instance, 1)}"
+
+    def argv(self) -> list[str]:
+        """The SITL's command line (run it with ``workdir`` as its cwd)."""
+        files = [str(self.defaults)] if self.defaults is not None else []
+        files.append(str(self.parm_path))
+        return [str(self.binary), "--model", "+", "--speedup", "1",
+                "--defaults", ",".join(files), "-I", str(self.instance),
+                "--sysid", str(self.sysid), "--home", self.home.arg(), "--wipe"]
+
+    def write_parm(self) -> Path:
+        """Create ``workdir`` and write this instance's parameter file into it."""
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        text = parm_text(dict(self.params), comment=(
+            f"fovswarm: {self.agent} (sysid {self.sysid}, SITL instance {self.instance}); "
+            "the scenario's [wind], see bridges/sitl.py"))
+        self.parm_path.write_text(text, encoding="utf-8")
+        return self.parm_path
+
+
+def plan_instances(scenario: Any, *, binary: Path, defaults: Path | None,
+                   instances: Sequence[int], run_dir: Path,
+                   heading_deg: float | None = None) -> list[SitlSpec]:
+    """One :class:`SitlSpec` per UAV of ``scenario`` (scenario order), UAV k on
+    ``instances[k]``, home at its start position, facing ``heading_deg`` (compass, every
+    UAV) or its scenario yaw (None), in ``run_dir/sitl/<agent>/``."""
+    agents = scenario.agents
+    if len(instances) != len(agents):
+        raise SitlError(f"{len(agents)} UAVs but {len(instances)} SITL instances")
+    if len(set(instances)) != len(instances):
+        raise SitlError(f"SITL instance numbers repeat: {list(instances)}")
+    origin = (scenario.origin.lat_deg, scenario.origin.lon_deg, scenario.origin.alt_m)
+    params = tuple(wind_params(scenario.wind).items())
+    return [
+        SitlSpec(agent=a.id, index=k, instance=int(instances[k]),
+                 home=home_of(a.start_pos_m, a.yaw_rad, origin, heading_deg),
+                 workdir=Path(run_dir) / "sitl" / a.id, binary=binary, defaults=defaults,
+                 params=params)
+        for k, a in enumerate(agents)
+    ]
+
+
+def ready_line(line: str) -> bool:
+    """True for SITL's line that says SERIAL0 listens (see :data:`READY_WORDS`)."""
+    return any(word in line for word in READY_WORDS)
+
+
+# ---------------------------------------------------------------- ground-truth UWB tags
+#: SIM_STATE (108): the simulator's true position (lat_int/lon_int degE7, alt m AMSL) and
+#: velocity (vn, ve, vd m/s): one message has all a tag needs (SIMSTATE, 164, has no
+#: altitude and no velocity).
+SIM_STATE_ID: Final[int] = 108
+#: A tag sample is skipped (not published) when its instance's last truth is older than
+#: this at the slot: the tag would report a position it cannot know.
+MAX_TRUTH_AGE_S: Final[float] = 0.25
+#: TIMESYNC round trips kept per link for the latency estimate (their median / 2).
+_RTT_WINDOW: Final[int] = 15
+_TIMESYNC_PERIOD_S: Final[float] = 1.0
+_RETRY_S: Final[float] = 0.5
+
+
+def sim_state_latlon_deg(msg: Any) -> tuple[float, float]:
+    """Latitude, longitude (deg) of a SIM_STATE message.
+
+    The MAVLink definition has ``lat``/``lon`` as float degrees and the extension fields
+    ``lat_int``/``lon_int`` in degE7. ArduPilot 4.7's SITL sends degE7 in the *float*
+    fields too (measured: ``lat : 372296000.0``), and a float32 of degrees would be
+    0.4-0.7 m coarse here anyway: take ``lat_int``/``lon_int`` when set, else the floats,
+    read as degE7 when they are out of the degree range."""
+    lat_i, lon_i = int(getattr(msg, "lat_int", 0) or 0), int(getattr(msg, "lon_int", 0) or 0)
+    if lat_i or lon_i:
+        return lat_i * 1e-7, lon_i * 1e-7
+    lat, lon = float(msg.lat), float(msg.lon)
+    if abs(lat) > 90.0 or abs(lon) > 180.0:
+        return lat * 1e-7, lon * 1e-7
+    return lat, lon
+
+
+class _SockWriter:
+    """File-like sink for pymavlink: writes each packed packet to a TCP socket."""
+
+    def __init__(self, sock: socket.socket) -> None:
+        self.sock = sock
+
+    def write(self, buf: bytes) -> None:
+        self.sock.sendall(buf)
+
+
+@dataclass
+class Truth:
+    """One ground-truth sample: ``t_mono_ns`` (when it was taken, our CLOCK_MONOTONIC),
+    ``pos_m`` and ``vel_mps`` ((3,) ENU in the scenario frame)."""
+
+    t_mono_ns: int
+    pos_m: Any
+    vel_mps: Any
+
+
+class TruthLink:
+    """SERIAL1 of one SITL instance: its true position as SIM_STATE, and the link latency.
+
+    ``connect`` (non-blocking retries: the port opens only once the bridge is on SERIAL0),
+    then SIM_STATE is asked for with MAV_CMD_SET_MESSAGE_INTERVAL at ``rate_hz`` (again
+    until it streams) and TIMESYNC is sent every second.
+
+    Time stamp of a sample: SIM_STATE carries no time, so a sample is taken to be
+    ``latency`` older than its arrival (CLOCK_MONOTONIC when this process read it), with
+    ``latency`` = median over the last 15 TIMESYNC round trips / 2 (on this machine's
+    loopback 3-9 ms round trips while four SITL ran; the round trip also holds the
+    SITL's time to answer, up to one 400 Hz loop, so this errs on the old side by at most
+    ~1 ms). Arrival times are read per ``recv``: messages batched in one TCP segment share
+    one arrival.
+    """
+
+    def __init__(self, *, index: int, agent: str, host: str, port: int,
+                 origin: tuple[float, float, float], rate_hz: float,
+                 source_system: int = 254) -> None:
+        from bridges._mav import LinkCounters, mavlink2
+
+        self.index = index
+        self.agent = agent
+        self.host = host
+        self.port = port
+        self.origin = origin
+        self.rate_hz = float(rate_hz)
+        self.source_system = int(source_system)
+        self.sock: socket.socket | None = None
+        self.mav: Any = None
+        self._mavlink2 = mavlink2
+        self.counters = LinkCounters()
+        self.target: tuple[int, int] | None = None
+        self.truth: Truth | None = None
+        self.samples = 0
+        self.rtt_ns: list[int] = []
+        self._next_try_mono = 0.0
+        self._next_sync_mono = 0.0
+        self._last_request_mono = -math.inf
+        self.errors: list[str] = []
+
+    @property
+    def connected(self) -> bool:
+        return self.sock is not None
+
+    @property
+    def latency_ns(self) -> int:
+        if not self.rtt_ns:
+            return 0
+        ordered = sorted(self.rtt_ns)
+        return ordered[len(ordered) // 2] // 2
+
+    def try_connect(self, now_mono: float) -> bool:
+        """One bounded connection attempt when due; True once connected."""
+        if self.sock is not None:
+            return True
+        if now_mono < self._next_try_mono:
+            return False
+        self._next_try_mono = now_mono + _RETRY_S
+        try:
+            sock = socket.create_connection((self.host, self.port), timeout=0.5)
+        except OSError:
+            return False
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        sock.setblocking(False)
+        self.sock = sock
+        self.mav = self._mavlink2.MAVLink(_SockWriter(sock), self.source_system, 190)
+        self.mav.robust_parsing = True
+        return True
+
+    def close(self) -> None:
+        if self.sock is not None:
+            with contextlib.suppress(OSError):
+                self.sock.close()
+        self.sock = None
+        self.mav = None
+        self.target = None
+
+    def _drop(self, why: str) -> None:
+        self.errors.append(why)
+        self.close()
+
+    def maintain(self, now_mono: float) -> None:
+        """Ask for SIM_STATE until it streams; TIMESYNC every second."""
+        if self.mav is None or self.target is None:
+            return
+        R = self._mavlink2
+        streaming = self.truth is not None and (
+            time.monotonic_ns() - self.truth.t_mono_ns) < 1e9
+        try:
+            if not streaming and now_mono - self._last_request_mono >= 1.0:
+                self._last_request_mono = now_mono
+                self.mav.command_long_send(self.target[0], self.target[1],
+                                           R.MAV_CMD_SET_MESSAGE_INTERVAL, 0, SIM_STATE_ID,
+                                           1e6 / self.rate_hz, 0, 0, 0, 0, 0)
+            if now_mono >= self._next_sync_mono:
+                self._next_sync_mono = now_mono + _TIMESYNC_PERIOD_S
+                self.mav.timesync_send(0, time.monotonic_ns())
+        except OSError as err:
+            self._drop(f"send: {err}")
+
+    def read(self) -> None:
+        """Read what the socket has and handle each message (arrival = now)."""
+        if self.sock is None:
+            return
+        try:
+            data = self.sock.recv(65536)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError as err:
+            self._drop(f"recv: {err}")
+            return
+        arrival_ns = time.monotonic_ns()
+        if not data:
+            self._drop("SITL closed the connection")
+            return
+        try:
+            msgs = self.mav.parse_buffer(data) or []
+        except (self._mavlink2.MAVError, ValueError, IndexError, TypeError):
+            self.counters.malformed += 1
+            return
+        for msg in msgs:
+            if self.counters.note(msg):
+                try:
+                    self.handle(msg, arrival_ns)
+                except (ValueError, TypeError, ArithmeticError):  # NaN fields and the like
+                    self.counters.malformed += 1
+
+    def handle(self, msg: Any, arrival_ns: int) -> None:
+        import numpy as np
+
+        from bridges._mav import geodetic_to_enu
+
+        kind = msg.get_type()
+        if kind == "HEARTBEAT":
+            if (self.target is None and msg.get_srcComponent() == 1
+                    and msg.autopilot != self._mavlink2.MAV_AUTOPILOT_INVALID):
+                self.target = (msg.get_srcSystem(), 1)
+        elif kind == "TIMESYNC":
+            if msg.tc1 != 0 and 0 < msg.ts1 <= arrival_ns:
+                self.rtt_ns.append(arrival_ns - int(msg.ts1))
+                del self.rtt_ns[:-_RTT_WINDOW]
+        elif kind == "SIM_STATE":
+            lat, lon = sim_state_latlon_deg(msg)
+            pos = geodetic_to_enu(lat, lon, float(msg.alt), self.origin)
+            vel = (float(msg.ve), float(msg.vn), -float(msg.vd))
+            if not all(math.isfinite(c) for c in (*pos, *vel)):
+                raise ValueError("non-finite SIM_STATE")
+            self.truth = Truth(arrival_ns - self.latency_ns, np.array(pos), np.array(vel))
+            self.samples += 1
+
+    def stats(self) -> dict[str, Any]:
+        ordered = sorted(self.rtt_ns)
+        return {"agent": self.agent, "port": self.port, "truth_samples": self.samples,
+                "rtt_ms_median": ordered[len(ordered) // 2] / 1e6 if ordered else None,
+                "rtt_ms_max": ordered[-1] / 1e6 if ordered else None,
+                "received": self.counters.received, "malformed": self.counters.malformed,
+                "errors": self.errors[-3:]}
+
+
+class SitlTags:
+    """The UAVs' simulated UWB tags from their SITL's ground truth (``swarm sitl-tags``).
+
+    The same tag model as ``swarm vehicles``: :class:`swarm.sim.UwbTags` (the TDMA slots
+    and the scenario's ``[noise]``) and :class:`bridges.vehicle.UwbPublisher` (the ``uwb``
+    samples). Tag k's sample at slot time s is its last truth moved on by its velocity to
+    s, plus the tag's noise offset; it is stamped ``t0 + s`` on the epoch clock (``t0``:
+    the wall time at which this process started its schedule). A tag whose truth is
+    missing or older than :data:`MAX_TRUTH_AGE_S` at its slot gives no sample (counted
+    in ``stale``).
+    """
+
+    def __init__(self, scenario: Any, links: Sequence[TruthLink], sink: Any, *,
+                 seed: int | None = None) -> None:
+        import numpy as np
+
+        from bridges.vehicle import UWB_MIN_SLOT_S
+        from swarm.sim import UwbNoise, UwbTags
+
+        if len(links) != len(scenario.agents):
+            raise SitlError(f"{len(scenario.agents)} UAVs but {len(links)} SITL links")
+        rng = np.random.default_rng(scenario.seed if seed is None else seed)
+        self.links = list(links)
+        self.tags = UwbTags(UwbNoise(scenario.noise, rng), len(links), min_slot_s=UWB_MIN_SLOT_S)
+        self.sink = sink
+        self.stale = [0] * len(links)
+        self.published = [0] * len(links)
+        self._t0_mono_ns = time.monotonic_ns()
+        self._t0_epoch_ns = time.time_ns()
+
+    def t_s(self) -> float:
+        return (time.monotonic_ns() - self._t0_mono_ns) / 1e9
+
+    def publish_due(self) -> None:
+        for k, slot_s, offset_m in self.tags.due(self.t_s()):
+            truth = self.links[k].truth
+            slot_mono_ns = self._t0_mono_ns + round(slot_s * 1e9)
+            age_s = None if truth is None else (slot_mono_ns - truth.t_mono_ns) / 1e9
+            if truth is None or age_s is None or age_s > MAX_TRUTH_AGE_S:
+                self.stale[k] += 1
+                continue
+            pos_m = truth.pos_m + truth.vel_mps * age_s + offset_m
+            self.sink(k, self._t0_epoch_ns + round(slot_s * 1e9), pos_m)
+            self.published[k] += 1
+
+    def run(self, stop: Any, *, connect_timeout_s: float,
+            ready: Any = None) -> None:
+        """Serve until ``stop`` is set. SitlError if a link is not up within
+        ``connect_timeout_s`` (naming the UAV and its port)."""
+        import selectors
+
+        deadline = time.monotonic() + connect_timeout_s
+        announced = False
+        poller = selectors.DefaultSelector()
+        registered: dict[int, socket.socket] = {}
+        try:
+            while not stop.is_set():
+                now = time.monotonic()
+                for link in self.links:
+                    if link.sock is None:
+                        if link.index in registered:
+                            with contextlib.suppress(KeyError, ValueError):
+                                poller.unregister(registered.pop(link.index))
+                        if link.try_connect(now):
+                            assert link.sock is not None
+                            poller.register(link.sock, selectors.EVENT_READ, link)
+                            registered[link.index] = link.sock
+                    link.maintain(now)
+                if not announced:
+                    if all(link.truth is not None for link in self.links):
+                        announced = True
+                        if ready is not None:
+                            ready()
+                    elif now > deadline:
+                        late = [f"{lk.agent} (tcp:{lk.host}:{lk.port})" for lk in self.links
+                                if lk.truth is None]
+                        raise SitlError(f"no SIM_STATE within {connect_timeout_s:g} s from "
+                                        f"{', '.join(late)}")
+                self.publish_due()
+                wait_s = min(0.05, max(0.0, self._t0_mono_ns / 1e9
+                                       + self.tags.next_slot_s() - time.monotonic_ns() / 1e9))
+                for key, _mask in poller.select(wait_s):
+                    key.data.read()
+        finally:
+            poller.close()
+            for link in self.links:
+                link.close()
+
+    def stats(self) -> dict[str, Any]:
+        return {"published": self.published, "stale": self.stale,
+                "links": [link.stats() for link in self.links]}
+
+
+def tags_main(argv: Sequence[str] | None = None) -> int:
+    """``swarm sitl-tags``: UWB tags of SITL copters until SIGINT/SIGTERM (exit 1 when a
+    link does not come up, 2 on bad arguments)."""
+    import argparse
+    import json
+    import signal
+    import sys
+    import threading
+
+    p = argparse.ArgumentParser(
+        prog="swarm sitl-tags",
+        description="Simulated UWB tags (the scenario's [noise] and TDMA slots) of ArduCopter "
+        "SITL copters, from each SITL's ground truth (SIM_STATE on its SERIAL1 port).")
+    p.add_argument("--scenario", default="paper", help="scenario name or TOML path")
+    p.add_argument("--instances", required=True, metavar="N,N,...",
+                   help="SITL instance number of each UAV, in scenario order")
+    p.add_argument("--host", default="127.0.0.1", help="the SITLs' host (default %(default)s)")
+    p.add_argument("--connect-timeout", type=float, default=120.0,
+                   help="bound for every link to stream ground truth, s (default %(default)s)")
+    p.add_argument("--seed", type=int, default=None, help="noise seed (default: scenario)")
+    p.add_argument("-v", "--verbose", action="store_true")
+    from swarm.bus import add_bus_arguments
+
+    add_bus_arguments(p)
+    args = p.parse_args(argv)
+    from swarm.cli import setup_logging
+
+    setup_logging(args.verbose)
+    from swarm.bus import Bus, BusError, options_from_args
+    from swarm.config import ConfigError, load_scenario
+
+    prog = "swarm sitl-tags"
+    try:
+        scenario = load_scenario(args.scenario)
+        try:
+            instances = [int(w) for w in args.instances.split(",")]
+        except ValueError as err:
+            raise SitlError(f"--instances {args.instances!r}: expected N,N,... ({err})") from err
+        if len(instances) != len(scenario.agents):
+            raise SitlError(f"--instances: {len(instances)} numbers for "
+                            f"{len(scenario.agents)} UAVs")
+        if not (args.connect_timeout > 0):
+            raise SitlError(f"--connect-timeout must be > 0, got {args.connect_timeout}")
+        opts = options_from_args(args)
+    except (ConfigError, ValueError) as err:
+        print(f"{prog}: {err}", file=sys.stderr)
+        return 2
+    origin = (scenario.origin.lat_deg, scenario.origin.lon_deg, scenario.origin.alt_m)
+    links = [TruthLink(index=k, agent=a.id, host=args.host, port=serial_port(n, 1),
+                       origin=origin, rate_hz=scenario.noise.rate_hz)
+             for k, (a, n) in enumerate(zip(scenario.agents, instances, strict=True))]
+    stop = threading.Event()
+
+    def _on_signal(signum: int, frame: Any) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, _on_signal)
+    signal.signal(signal.SIGTERM, _on_signal)
+    try:
+        bus = Bus.open(opts)
+    except BusError as err:
+        print(f"{prog}: {err}", file=sys.stderr)
+        return 1
+    try:
+        from bridges.vehicle import UwbPublisher
+
+        tags = SitlTags(scenario, links, UwbPublisher(bus, scenario), seed=args.seed)
+
+        def _ready() -> None:
+            print(f"ready sitl-tags {','.join(str(n) for n in instances)} "
+                  f"rate {scenario.noise.rate_hz:g} Hz", flush=True)
+
+        try:
+            tags.run(stop, connect_timeout_s=args.connect_timeout, ready=_ready)
+        except SitlError as err:
+            print(f"{prog}: {err}", file=sys.stderr)
+            return 1
+        finally:
+            print(json.dumps({"sitl_tags": tags.stats()}), flush=True)
+    finally:
+        bus.close()
+    return 0
