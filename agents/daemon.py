@@ -64,6 +64,11 @@ Rules the core implements (documented here once; tests in tests/unit/test_daemon
   t0_ns) / 1e9`` with both from the samples' own clock. ``t0_ns`` is the ``src_t_ns`` of
   the agent's first ``cmd`` with ``mode != "idle"`` and ``src_t_ns != 0`` (after start a
   stepped cmd is never idle); it is also reported in the log line at start.
+- **Own bridge.** Once this agent has seen its MAVLink bridge's liveliness token
+  (``process_alive_key(s, me, "bridge")``), losing it holds the agent (reason ``own
+  bridge gone``) until it returns: nothing carries its commands to the autopilot, which
+  stops by its own timeout (ArduCopter's GUID_TIMEOUT, PX4's offboard loss), and the
+  agents that sense it hold with it. An agent never given a bridge is not affected.
 - **Start gate.** After ``start`` an agent begins tracking only once its yaw is within
   ``safety.yaw_tolerance_rad`` of the scenario's and every out-target is inside s̃ (at
   the sample being stepped); until then it holds with reason ``start gate: ...``
@@ -269,6 +274,8 @@ class AgentCore:
     _last_z_m: float = 0.0
     #: the start gate (yaw within tolerance, every target inside s̃) has let it track
     _gate_open: bool = False
+    #: own MAVLink bridge: None = never seen (a bench or test feed), else its liveliness
+    bridge_alive: bool | None = None
 
     def __post_init__(self) -> None:
         self.yaw_rad = float(self.config.scenario_yaw_rad)
@@ -364,6 +371,12 @@ class AgentCore:
                 out.append(f"in-neighbour {w} {'holding' if last.mode == 'hold' else last.mode}")
         return out
 
+    def on_bridge_alive(self, alive: bool) -> None:
+        """The own bridge's liveliness token appeared (True) or went (False)."""
+        if self.bridge_alive and not alive:
+            log.warning("own bridge gone: holding (its autopilot stops on its own timeout)")
+        self.bridge_alive = bool(alive)
+
     def on_control(self, key: str, msg: Control, mono_ns: int) -> None:
         """A ground ``Control``; ignored unless addressed to this agent or ``*``."""
         if msg.target not in ("*", self.config.agent_id):
@@ -424,6 +437,10 @@ class AgentCore:
                 problems.append(f"neighbour {j} missing")
         if self.started:
             problems.extend(self._watcher_problems(mono_ns))
+        if self.bridge_alive is False:
+            # nothing carries the commands to the autopilot: say so, and let the agents
+            # that sense this one hold with it (hold_with_watchers)
+            problems.append("own bridge gone")
         reason = self._latched_reason()
         if reason is None and problems:
             reason = "; ".join(problems)
@@ -654,6 +671,9 @@ class AgentCore:
             return None
         if kind == "watch":
             self.on_watcher_cmd(key, msg, mono_ns)
+            return None
+        if kind == "bridge":
+            self.on_bridge_alive(bool(msg))
             return None
         raise ValueError(f"unknown event kind {kind!r}")
 
@@ -1013,7 +1033,7 @@ def run_agent(
     # Controls count from the start (a ``start`` must not be lost), and so do states
     # when they are not the position source (they publish nothing; armed and yaw count).
     live = [False]
-    early_kinds = ("ctl",) if position_source == "mavlink" else ("ctl", "state")
+    early_kinds = ("ctl", "bridge") if position_source == "mavlink" else ("ctl", "state", "bridge")
 
     def handle(kind: str, key: str, msg: Any, arrival_ns: int) -> None:
         """One event, with the lock held."""
@@ -1126,6 +1146,8 @@ def run_agent(
             subs.append(bus.subscribe(keys.kind_glob(sw, "state"), VehicleState, on_any_state))
         if position_source == "uwb":
             subs.append(bus.subscribe(keys.agent_key(sw, agent_id, "uwb"), Uwb, enqueue("uwb")))
+        subs.append(bus.subscribe_liveliness(keys.process_alive_key(sw, agent_id, "bridge"),
+                                             enqueue("bridge")))
         # poses of the out-neighbours (and attraction targets) always; of the collision
         # candidates while the gate says they may come within R_c
         fixed = [j for j in cfg.subscribed_ids if gate is None or j not in gate.candidates]

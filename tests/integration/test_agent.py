@@ -294,6 +294,7 @@ def verify_agent(s: Swarm, a: str) -> list[VelocityCmd]:
             t0 = c.ref_t0_ns  # the reference origin: the first step with the start gate open
         pos, _ = published[c.src_t_ns]
         nbrs = {j: poses[j][seq].pos_m[:2] for j, seq in c.nbr_seq.items() if j != a}
+        vels = {j: poses[j][seq].vel_mps[:2] for j, seq in c.nbr_seq.items() if j != a}
         # the own id in nbr_seq names the VehicleState whose yaw turned the sectors
         yaw = s.yaw_by_state_seq[a][c.nbr_seq[a]] if a in c.nbr_seq else None
         started = c.mode != "idle"
@@ -301,6 +302,7 @@ def verify_agent(s: Swarm, a: str) -> list[VelocityCmd]:
             t_ns=c.src_t_ns, own_pos_m=pos[:2], neighbours_m=nbrs, yaw_rad=yaw,
             started=started, hold_reason=c.reason if c.mode == "hold" else None,
             t_ref_s=(c.src_t_ns - t0) / 1e9 if started and t0 is not None else 0.0,
+            neighbour_vel_mps=vels,
         )  # fmt: skip
         assert r.mode == c.mode, f"{a} cmd {c.seq}: mode {c.mode} != recomputed {r.mode}"
         err = np.abs(np.asarray(c.vel_mps[:2]) - r.cmd_mps).max()

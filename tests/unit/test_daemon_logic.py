@@ -534,3 +534,21 @@ def test_mavlink_source_steps_once_per_autopilot_sample_time(scenario):
     newer = _state_at("uav2", 4, yaw=0.0, pos=(4.5, 1.0, 5.0), pos_t_ns=t_pos + 20 * MS)
     assert core.handle("state", key("uav2", "state"), newer, 14 * MS, 0).cmd.src_t_ns == (
         t_pos + 20 * MS)
+
+
+def test_own_bridge_gone_holds_until_it_returns(scenario):
+    bridge_key = keys.process_alive_key(SW, "uav2", "bridge")
+    core = make_core(scenario, "uav2")
+    core.boot(0)
+    feed_all_neighbours(core, scenario, 0)
+    core.handle("ctl", CTL, ctl("start"), 0, 0)
+    assert own(core, 0, 10 * MS, 4.5, 1.0).cmd.mode == "track"  # never had a bridge: flies
+    core.handle("bridge", bridge_key, True, 11 * MS, 0)
+    assert own(core, 1, 20 * MS, 4.5, 1.0).cmd.mode == "track"
+    core.handle("bridge", bridge_key, False, 21 * MS, 0)
+    out = own(core, 2, 30 * MS, 4.5, 1.0)
+    assert (out.cmd.mode, out.cmd.reason, out.cmd.vel_mps) == ("hold", "own bridge gone",
+                                                               (0.0, 0.0, 0.0))
+    assert core.status(31 * MS, 0).hold_reason == "own bridge gone"
+    core.handle("bridge", bridge_key, True, 32 * MS, 0)
+    assert own(core, 3, 40 * MS, 4.5, 1.0).cmd.mode == "track"
