@@ -31,7 +31,8 @@ velocity in OFFBOARD, and the offboard-loss failsafe: no setpoint for COM_OF_LOS
 -> AUTO.LOITER (hold; PX4's action is configurable, hold is what we copy).
 
 Time. Simulated time runs ``--speed`` times wall time; every MAVLink rate and timeout
-above is in simulated seconds. Kinematics (velocity response, acceleration limit, wind)
+above is in simulated seconds. Kinematics (the scenario's ``[vehicle]`` model of the
+autopilot's velocity response, by default ArduCopter's as identified on SITL, and wind)
 come from :mod:`swarm.sim`. Each vehicle also acts as its UAV's UWB tag: ``uwb`` samples
 (true ENU position plus the scenario's noise, dropouts and NLOS bias) at the scenario's
 UWB rate (simulated time) on ``swarm/<swarm>/<agent>/uwb``. The tags range in turn, as
@@ -136,8 +137,11 @@ class VehicleParams:
     yaw_rate_max_radps: float = math.radians(90.0)
     default_stream_hz: float = 10.0
     max_stream_hz: float = 50.0
-    tau_s: float = 0.3
+    tau_s: float = 0.3  # the first-order model's, when no `model` is given
     a_max_mps2: float = 4.0
+    #: the scenario's ``[vehicle]`` (``swarm.config.VehicleConfig``) for
+    #: :func:`swarm.sim.vehicle_model`; None: first-order with tau_s and a_max_mps2
+    model: Any = None
 
     def __post_init__(self) -> None:
         if self.autopilot not in ("ardupilot", "px4"):
@@ -645,7 +649,7 @@ class Fleet:
         uwb_sink: Callable[[int, np.ndarray, np.ndarray], None] | None = None,
         seed: int | None = None,
     ) -> None:
-        from swarm.sim import UwbNoise, WindModel
+        from swarm.sim import FirstOrderVehicle, UwbNoise, WindModel, vehicle_model
 
         if not speed > 0:
             raise ValueError(f"speed: must be > 0, got {speed}")
@@ -686,6 +690,9 @@ class Fleet:
             self.close()
             raise
         self.ports = [s.getsockname()[1] for s in self.socks]
+        n = len(self.vehicles)
+        self.dynamics = (FirstOrderVehicle(params.tau_s, params.a_max_mps2) if params.model is None
+                         else vehicle_model(params.model, n, 3))
         self._t0_mono = time.monotonic()
         self.t_sim_s = 0.0
         # UWB round: the noise of all tags is drawn at the round's start, so a seed gives
@@ -741,8 +748,6 @@ class Fleet:
 
     def step(self, t_s: float) -> None:
         """Advance every vehicle to simulated time ``t_s`` (sub-steps of <= 20 ms)."""
-        from swarm.sim import vehicle_step
-
         n = len(self.vehicles)
         dt_total = t_s - self.t_sim_s
         if dt_total <= 0:
@@ -750,7 +755,8 @@ class Fleet:
         steps = max(1, math.ceil(dt_total / 0.02))
         dt = dt_total / steps
         for s in range(steps):
-            t = self.t_sim_s + (s + 1) * dt
+            t0 = self.t_sim_s + s * dt
+            t = t0 + dt
             pos = np.array([v.pos_m for v in self.vehicles])
             vel = np.array([v.vel_mps for v in self.vehicles])
             cmd = np.array([v.target_velocity(t) for v in self.vehicles])
@@ -758,9 +764,9 @@ class Fleet:
             dist[:, :2] = self.wind.disturbance_mps(t, n)
             flying = np.array([v.flying for v in self.vehicles])
             dist[~flying] = 0.0
-            new_pos, new_vel = vehicle_step(
-                pos, vel, cmd, dist, dt, tau_s=self.params.tau_s, a_max_mps2=self.params.a_max_mps2
-            )
+            # a vehicle on the ground starts its velocity path afresh when it lifts off
+            self.dynamics.reset(~flying, np.zeros((n, 3)))
+            new_pos, new_vel = self.dynamics.step(pos, vel, cmd, dist, t_s=t0, dt_s=dt)
             for i, v in enumerate(self.vehicles):
                 if v.flying:
                     v.pos_m = np.array(new_pos[i], dtype=float)
@@ -908,8 +914,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         scenario = load_scenario(args.scenario)
         key = load_signing_key(args.signing_key) if args.signing_key else None
         params = VehicleParams(autopilot=args.autopilot, ekf_delay_s=args.ekf_delay,
-                               tau_s=scenario.vehicle.tau_s,
-                               a_max_mps2=scenario.vehicle.a_max_mps2)
+                               model=scenario.vehicle)
     except (ConfigError, ValueError, OSError) as err:
         print(f"swarm vehicles: {err}", file=sys.stderr)
         return 2

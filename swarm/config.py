@@ -30,6 +30,7 @@ import numpy as np
 from swarm.keys import validate_id
 
 __all__ = [
+    "VEHICLE_MODEL_KEYS",
     "AgentConfig",
     "CollisionConfig",
     "ConfigError",
@@ -132,12 +133,38 @@ class ReferenceConfig:
     speed_mps: float = 1.0
 
 
+#: The vehicle models a ``[vehicle]`` table can name, and the keys each one takes.
+VEHICLE_MODEL_KEYS: dict[str, tuple[str, ...]] = {
+    "first-order": ("tau_s", "a_max_mps2"),
+    "arducopter": ("delay_s", "accel_max_mps2", "jerk_max_mps3", "lag_s", "pos_p", "vel_p",
+                   "accel_z_max_mps2", "jerk_z_max_mps3"),
+}
+
+
 @dataclass(frozen=True)
 class VehicleConfig:
-    """The vehicle's own velocity loop: first-order response τ and acceleration limit."""
+    """The vehicle's own velocity loop (``swarm.sim.vehicle_model`` builds it).
 
+    ``model = "arducopter"`` (the default): ArduCopter 4.7's GUIDED response to velocity
+    setpoints, identified on SITL (README "Vehicle model"): dead time ``delay_s``, the
+    kinematic shaping's ``accel_max_mps2`` / ``jerk_max_mps3`` (WPNAV_ACCEL, PSC_JERK_XY;
+    ``accel_z_max_mps2`` / ``jerk_z_max_mps3`` vertically) and the airframe's tracking
+    lag ``lag_s``. ``model = "first-order"``: the older model, a first-order response τ
+    (``tau_s``) with an acceleration limit (``a_max_mps2``); a table with only those keys
+    (scenarios written before the ArduCopter model) is first-order.
+    """
+
+    model: str = "arducopter"
     tau_s: float = 0.3
     a_max_mps2: float = 4.0
+    delay_s: float = 0.05
+    accel_max_mps2: float = 2.5
+    jerk_max_mps3: float = 5.0
+    lag_s: float = 0.08
+    pos_p: float = 1.0
+    vel_p: float = 2.0
+    accel_z_max_mps2: float = 1.0
+    jerk_z_max_mps3: float = 5.0
 
 
 @dataclass(frozen=True)
@@ -454,6 +481,34 @@ def _sector_set(t: _Table) -> tuple[SectorConfig, ...]:
     return tuple(out)
 
 
+def _vehicle(vt: _Table) -> VehicleConfig:
+    """``[vehicle]``: the model and its keys; a key of the other model is refused."""
+    default = VehicleConfig()
+    legacy = "model" not in vt.data and any(k in vt.data for k in VEHICLE_MODEL_KEYS["first-order"])
+    model = vt.string("model", "first-order" if legacy else default.model,
+                      tuple(VEHICLE_MODEL_KEYS))
+    for other, keys in VEHICLE_MODEL_KEYS.items():
+        if other == model:
+            continue
+        for k in keys:
+            if k in vt.data and k not in VEHICLE_MODEL_KEYS[model]:
+                raise vt.err(k, f"is a key of model {other!r}, not of model {model!r} "
+                                f"(its keys: {', '.join(VEHICLE_MODEL_KEYS[model])})")
+    values: dict[str, float] = {}
+    non_negative = ("delay_s", "lag_s", "pos_p", "vel_p")
+    for k in VEHICLE_MODEL_KEYS[model]:
+        values[k] = vt.number(k, getattr(default, k),
+                              _non_negative if k in non_negative else _positive)
+    if model == "arducopter":
+        if values["delay_s"] > 2.0:
+            raise vt.err("delay_s", f"must be ≤ 2 s (a dead time, not a timeout), got "
+                                    f"{values['delay_s']:g}")
+        if values["lag_s"] > 5.0:
+            raise vt.err("lag_s", f"must be ≤ 5 s, got {values['lag_s']:g}")
+    vt.finish()
+    return VehicleConfig(model=model, **values)
+
+
 def parse_scenario(text: str, *, source: str = "<string>", force: bool = False) -> Scenario:
     """Parse and validate scenario TOML ``text``; ``source`` names it in errors.
 
@@ -552,12 +607,7 @@ def parse_scenario(text: str, *, source: str = "<string>", force: bool = False) 
     )
     rt.finish()
 
-    vt = root.table("vehicle")
-    vehicle = VehicleConfig(
-        tau_s=vt.number("tau_s", 0.3, _positive),
-        a_max_mps2=vt.number("a_max_mps2", 4.0, _positive),
-    )
-    vt.finish()
+    vehicle = _vehicle(root.table("vehicle"))
 
     nt = root.table("noise")
     noise = NoiseConfig(
@@ -813,8 +863,11 @@ def dump_scenario(
         f"axis = [{_fmt(base.reference.axis[0])}, {_fmt(base.reference.axis[1])}]",
         "",
         "[vehicle]",
-        f"tau_s = {_fmt(base.vehicle.tau_s)}",
-        f"a_max_mps2 = {_fmt(base.vehicle.a_max_mps2)}",
+        f'model = "{base.vehicle.model}"',
+        *(
+            f"{k} = {_fmt(getattr(base.vehicle, k))}"
+            for k in VEHICLE_MODEL_KEYS[base.vehicle.model]
+        ),
         "",
         "[noise]",
         f"rate_hz = {_fmt(base.noise.rate_hz)}",

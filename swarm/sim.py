@@ -2,8 +2,11 @@
 
 Models (shared with ``bridges/vehicle.py``):
 
-- :func:`vehicle_step` — each vehicle's own velocity loop: a first-order response
-  (time constant τ) toward the command plus the residual wind, acceleration-limited.
+- :func:`vehicle_model` — each vehicle's own velocity loop, as the scenario's
+  ``[vehicle]`` names it: :class:`ArduCopterVehicle` (ArduCopter's GUIDED response to
+  velocity setpoints: dead time, its jerk-limited kinematic shaping, a tracking lag;
+  identified on SITL) or :class:`FirstOrderVehicle` (:func:`vehicle_step`: a first-order
+  response, time constant τ, acceleration-limited). Both take the residual wind.
 - :class:`WindModel` — gusty wind as a velocity disturbance: a mean plus a 2-D
   Ornstein–Uhlenbeck gust (correlation time T, half of it shared by the whole swarm),
   its magnitude clipped at the configured peak, times the rejection factor of the
@@ -38,6 +41,9 @@ import numpy as np
 from swarm import control, fov
 
 __all__ = [
+    "ArduCopterParams",
+    "ArduCopterVehicle",
+    "FirstOrderVehicle",
     "NoiseParams",
     "SimError",
     "SimEvent",
@@ -50,6 +56,7 @@ __all__ = [
     "sim_swarm",
     "simulate",
     "simulate_setup",
+    "vehicle_model",
     "vehicle_step",
 ]
 
@@ -99,6 +106,306 @@ def vehicle_step(
     new_vel = vel_mps + dv
     new_pos = pos_m + 0.5 * (vel_mps + new_vel) * dt_s
     return new_pos, new_vel
+
+
+def _sqrt_controller(err: np.ndarray, p: float, second_ord_lim: float, dt_s: float) -> np.ndarray:
+    """ArduPilot's ``sqrt_controller`` (AP_Math/control.cpp) on error norms err (n,) ≥ 0.
+
+    Linear (p·e) up to e = lim/p², then √(2·lim·(e − lim/(2p²))) so the correction's own
+    rate of change stays within ``second_ord_lim``; never more than e/dt (no overshoot
+    within one step).
+    """
+    linear_dist = second_ord_lim / (p * p)
+    out = np.where(
+        err > linear_dist,
+        np.sqrt(2.0 * second_ord_lim * np.maximum(err - 0.5 * linear_dist, 0.0)),
+        err * p,
+    )
+    return np.minimum(out, err / dt_s)
+
+
+def _shrink(norm: np.ndarray, lim: np.ndarray | float) -> np.ndarray:
+    """Factor (n,) that brings vectors of these norms down to at most lim (1 within it)."""
+    lim_a = np.maximum(lim, 1e-300)
+    return lim_a / np.maximum(norm, lim_a)
+
+
+def _limit_accel_corner(
+    vx: np.ndarray, vy: np.ndarray, ax: np.ndarray, ay: np.ndarray, a_max: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """ArduPilot's ``limit_accel_corner_xy`` on components (n,): ‖a‖ ≤ a_max.
+
+    Along the velocity v: accelerating, the cross-track part has priority and the
+    along-track part gets what is left; braking, the along-track part (≤ a_max) has
+    priority. A vehicle at rest gets a plain norm limit. (Components, not (n, 2) rows:
+    this runs every sub-step of every vehicle, and small-array numpy calls are the cost.)
+    """
+    speed = np.hypot(vx, vy)
+    moving = speed > 0.0
+    inv = 1.0 / np.where(moving, speed, 1.0)
+    ux, uy = vx * inv, vy * inv
+    n_a = np.hypot(ax, ay)
+    pre = _shrink(n_a, 2.0 * a_max)  # pre-limit, as ArduPilot does
+    px, py = ax * pre, ay * pre
+    along = px * ux + py * uy
+    cx, cy = px - ux * along, py - uy * along
+    n_c = np.hypot(cx, cy)
+    a2 = a_max * a_max
+    accel = along > 0.0
+    # accelerating: cross-track first; braking: along-track first
+    along_acc = np.minimum(along, np.sqrt(np.maximum(a2 - np.minimum(n_c, a_max) ** 2, 0.0)))
+    along_brk = np.maximum(along, -a_max)
+    cross_lim = np.where(accel, a_max, np.sqrt(np.maximum(a2 - along_brk * along_brk, 0.0)))
+    c_s = _shrink(n_c, cross_lim)
+    al = np.where(accel, along_acc, along_brk)
+    rest = _shrink(n_a, a_max)
+    out_x = np.where(moving, cx * c_s + ux * al, ax * rest)
+    out_y = np.where(moving, cy * c_s + uy * al, ay * rest)
+    return out_x, out_y
+
+
+@dataclass(frozen=True)
+class ArduCopterParams:
+    """ArduCopter 4.7's response to GUIDED velocity setpoints (identified on SITL).
+
+    delay_s: dead time from the setpoint's arrival until the kinematic path starts to
+    move (MAVLink handling, the 400 Hz loop, the attitude response's own onset).
+    accel_max_mps2 / jerk_max_mps3: the horizontal kinematic shaping of
+    ``AC_PosControl::input_vel_accel_xy`` (WPNAV_ACCEL = 250 cm/s², PSC_JERK_XY = 5 m/s³);
+    accel_z_max_mps2 / jerk_z_max_mps3: the vertical one (WPNAV_ACCEL_Z, PSC_JERK_Z).
+    pos_p / vel_p: the position and velocity loops that make the airframe track the path
+    (PSC_POSXY_P = 1, PSC_VELXY_P = 2, 1/s); lag_s: the time constant of the airframe's
+    acceleration behind the loops' demand (the lean-angle response: ATC_INPUT_TC and the
+    rate loops). substep_s: the largest integration step (ArduCopter runs at 400 Hz; at
+    20 ms the rise times are within 15 ms of a 2.5 ms step's, and the defaults were fitted
+    at 20 ms). The defaults are the ``paper`` scenario's.
+    """
+
+    delay_s: float = 0.05
+    accel_max_mps2: float = 2.5
+    jerk_max_mps3: float = 5.0
+    lag_s: float = 0.08
+    pos_p: float = 1.0
+    vel_p: float = 2.0
+    accel_z_max_mps2: float = 1.0
+    jerk_z_max_mps3: float = 5.0
+    substep_s: float = 0.02
+
+    def __post_init__(self) -> None:
+        for name in ("accel_max_mps2", "jerk_max_mps3", "accel_z_max_mps2", "jerk_z_max_mps3",
+                     "substep_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise SimError(f"vehicle model 'arducopter': {name} must be > 0, got {v}")
+        for name in ("delay_s", "lag_s", "pos_p", "vel_p"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise SimError(f"vehicle model 'arducopter': {name} must be >= 0, got {v}")
+
+
+class FirstOrderVehicle:
+    """:func:`vehicle_step` behind the vehicle-model interface (no state of its own)."""
+
+    name = "first-order"
+
+    def __init__(self, tau_s: float, a_max_mps2: float) -> None:
+        if not (tau_s > 0 and a_max_mps2 > 0):
+            raise SimError(
+                f"vehicle model 'first-order': tau_s and a_max_mps2 must be > 0, got "
+                f"{tau_s}, {a_max_mps2}"
+            )
+        self.tau_s = float(tau_s)
+        self.a_max_mps2 = float(a_max_mps2)
+
+    def step(
+        self,
+        pos_m: np.ndarray,
+        vel_mps: np.ndarray,
+        cmd_mps: np.ndarray,
+        disturbance_mps: np.ndarray,
+        *,
+        t_s: float,
+        dt_s: float,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Advance from t_s to t_s + dt_s under cmd_mps (see :class:`ArduCopterVehicle`)."""
+        return vehicle_step(
+            pos_m, vel_mps, cmd_mps, disturbance_mps, dt_s,
+            tau_s=self.tau_s, a_max_mps2=self.a_max_mps2,
+        )  # fmt: skip
+
+    def reset(self, mask: np.ndarray, vel_mps: np.ndarray) -> None:
+        """Nothing to forget: the state is the caller's (pos, vel)."""
+
+
+class ArduCopterVehicle:
+    """n vehicles flying ArduCopter's GUIDED velocity control, vectorised.
+
+    The chain, per vehicle (frames: ENU, m/s; shapes (n, d), d = 2 or 3):
+
+    1. dead time: the setpoint in force at t is the one commanded at t − delay_s;
+    2. kinematic shaping, as ``AC_PosControl::input_vel_accel_xy`` → ``shape_vel_accel_xy``
+       (AP_Math/control.cpp) does it: a path (v_p, a_p) with v_p' = a_p; the acceleration
+       target is ``sqrt_controller(v_sp − v_p, J/A, J)`` (linear 1/s gain J/A, then a
+       square-root law so the approach stays jerk-limited), limited to A with braking
+       priority (``limit_accel_corner_xy``), and a_p moves toward it at most J·dt
+       (``shape_accel_xy``). The vertical axis the same with (A_z, J_z), clipped;
+    3. tracking, as ``AC_PosControl::update_xy_controller``: the demand
+       a_d = a_p + vel_p·(v_p + pos_p·(x_p − x) − v) (feed-forward plus the P terms of
+       the position and velocity loops on the path's position x_p), and the airframe's
+       acceleration follows a_d with time constant lag_s (the lean-angle response).
+       The residual wind adds to the airframe's velocity after this loop (the wind
+       model already is what the loop leaves, so it is not rejected a second time).
+
+    State: the path (v_p, a_p), the tracking error x_p − x, the airframe's own tracked
+    velocity and acceleration, and the setpoint history for the dead time.
+    Time comes in (``t_s``): pure, no clock. ``reset`` re-starts the path of the vehicles
+    in ``mask`` at a given velocity (a vehicle on the ground, a mode change).
+    """
+
+    name = "arducopter"
+
+    def __init__(self, params: ArduCopterParams, n: int, dim: int,
+                 vel_mps: np.ndarray | None = None) -> None:
+        if dim not in (2, 3):
+            raise SimError(f"vehicle model 'arducopter': dim must be 2 or 3, got {dim}")
+        self.p = params
+        self.n = int(n)
+        self.dim = int(dim)
+        v0 = np.zeros((n, dim)) if vel_mps is None else np.array(vel_mps, dtype=np.float64)
+        if v0.shape != (n, dim):
+            raise SimError(f"vehicle model: vel_mps must have shape ({n}, {dim}), got {v0.shape}")
+        self.path_vel_mps = v0.copy()
+        self.path_acc_mps2 = np.zeros((n, dim))
+        self.track_err_m = np.zeros((n, dim))  # x_p − x (the wind's share left out)
+        self.track_vel_mps = v0.copy()
+        self.track_acc_mps2 = np.zeros((n, dim))
+        # setpoint history for the dead time: (t_s, cmd) oldest first; before the first
+        # entry the setpoint is the velocity the vehicles started with (a hold)
+        self._hist: list[tuple[float, np.ndarray]] = []
+        self._before = v0.copy()
+
+    def reset(self, mask: np.ndarray, vel_mps: np.ndarray) -> None:
+        """Restart the path of vehicles ``mask`` (n,) bool at ``vel_mps`` (n, d), no accel."""
+        m = np.asarray(mask, dtype=bool)
+        if not np.any(m):
+            return
+        v = np.asarray(vel_mps, dtype=np.float64)
+        self.path_vel_mps[m] = v[m]
+        self.path_acc_mps2[m] = 0.0
+        self.track_err_m[m] = 0.0
+        self.track_vel_mps[m] = v[m]
+        self.track_acc_mps2[m] = 0.0
+        for _t, c in self._hist:
+            c[m] = v[m]
+        self._before[m] = v[m]
+
+    def _delayed(self, t_s: float) -> np.ndarray:
+        """The setpoint in force at t_s: the last one commanded at or before t_s − delay."""
+        due = t_s - self.p.delay_s + 1e-9
+        h = self._hist
+        k = 0
+        while k + 1 < len(h) and h[k + 1][0] <= due:
+            k += 1
+        if k:
+            self._before = h[k - 1][1]
+            del h[:k]
+        return h[0][1] if h and h[0][0] <= due else self._before
+
+    def _shape(self, sp: np.ndarray, dt_s: float) -> None:
+        """One step of the path toward setpoint sp (n, d): ArduPilot's order of updates."""
+        p = self.p
+        v, a = self.path_vel_mps, self.path_acc_mps2
+        v += a * dt_s  # update_pos_vel_accel_xy: the path moves first
+        # horizontal: shape_vel_accel_xy with limit_total_accel = false
+        vx, vy = v[:, 0], v[:, 1]
+        ex, ey = sp[:, 0] - vx, sp[:, 1] - vy
+        e = np.hypot(ex, ey)
+        rate = _sqrt_controller(e, p.jerk_max_mps3 / p.accel_max_mps2, p.jerk_max_mps3, dt_s)
+        k = rate / np.where(e > 0.0, e, 1.0)
+        tx, ty = _limit_accel_corner(vx, vy, ex * k, ey * k, p.accel_max_mps2)
+        dx, dy = tx - a[:, 0], ty - a[:, 1]
+        j = _shrink(np.hypot(dx, dy), p.jerk_max_mps3 * dt_s)  # shape_accel_xy
+        a[:, 0] += dx * j
+        a[:, 1] += dy * j
+        if self.dim == 3:  # vertical: shape_vel_accel (1-D), accel within ±A_z
+            ez = sp[:, 2] - v[:, 2]
+            rz = _sqrt_controller(np.abs(ez), p.jerk_z_max_mps3 / p.accel_z_max_mps2,
+                                  p.jerk_z_max_mps3, dt_s)
+            tz = np.clip(np.copysign(rz, ez), -p.accel_z_max_mps2, p.accel_z_max_mps2)
+            jz = p.jerk_z_max_mps3 * dt_s
+            a[:, 2] += np.clip(tz - a[:, 2], -jz, jz)
+
+    def step(
+        self,
+        pos_m: np.ndarray,
+        vel_mps: np.ndarray,
+        cmd_mps: np.ndarray,
+        disturbance_mps: np.ndarray,
+        *,
+        t_s: float,
+        dt_s: float,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Advance from t_s to t_s + dt_s with cmd_mps commanded at t_s; returns (pos, vel).
+
+        pos_m, vel_mps: the airframe's state (n, d); cmd_mps: the velocity setpoint
+        (n, d); disturbance_mps: residual wind (n, d), added to what the airframe tracks.
+        Internally in sub-steps of at most ``substep_s``; t_s must not decrease.
+        """
+        if not dt_s > 0:
+            raise SimError(f"vehicle model 'arducopter': dt_s must be > 0, got {dt_s}")
+        cmd = np.array(cmd_mps, dtype=np.float64)
+        if cmd.shape != (self.n, self.dim):
+            raise SimError(
+                f"vehicle model: cmd_mps must have shape ({self.n}, {self.dim}), got {cmd.shape}"
+            )
+        if self._hist and t_s < self._hist[-1][0]:
+            raise SimError(f"vehicle model: time went backwards ({self._hist[-1][0]} -> {t_s})")
+        self._hist.append((float(t_s), cmd))
+        p = self.p
+        k = max(1, math.ceil(dt_s / p.substep_s - 1e-9))
+        h = dt_s / k
+        beta = 1.0 if p.lag_s == 0 else -math.expm1(-h / p.lag_s)
+        pos = np.array(pos_m, dtype=np.float64)
+        vel = np.array(vel_mps, dtype=np.float64)
+        dist = np.asarray(disturbance_mps, dtype=np.float64)
+        vt, at, err = self.track_vel_mps, self.track_acc_mps2, self.track_err_m
+        for i in range(k):
+            self._shape(self._delayed(t_s + i * h), h)
+            demand = self.path_acc_mps2 + p.vel_p * (self.path_vel_mps + p.pos_p * err - vt)
+            at += beta * (demand - at)
+            vt_new = vt + at * h
+            err += (self.path_vel_mps - 0.5 * (vt + vt_new)) * h
+            new_vel = vt_new + dist
+            pos += 0.5 * (vel + new_vel) * h
+            vt[:] = vt_new
+            vel = new_vel
+        return pos, vel
+
+
+def vehicle_model(cfg: Any, n: int, dim: int) -> FirstOrderVehicle | ArduCopterVehicle:
+    """The vehicle model a ``[vehicle]`` config (``swarm.config.VehicleConfig``) names.
+
+    ``cfg.model``: "first-order" (tau_s, a_max_mps2) or "arducopter" (delay_s,
+    accel_max_mps2, jerk_max_mps3, lag_s, pos_p, vel_p, accel_z_max_mps2,
+    jerk_z_max_mps3); a config
+    without ``model`` is first-order. n vehicles in d = 2 or 3 dimensions, at rest.
+    """
+    kind = getattr(cfg, "model", "first-order")
+    if kind == "first-order":
+        return FirstOrderVehicle(float(cfg.tau_s), float(cfg.a_max_mps2))
+    if kind == "arducopter":
+        params = ArduCopterParams(
+            delay_s=float(cfg.delay_s),
+            accel_max_mps2=float(cfg.accel_max_mps2),
+            jerk_max_mps3=float(cfg.jerk_max_mps3),
+            lag_s=float(cfg.lag_s),
+            pos_p=float(getattr(cfg, "pos_p", 1.0)),
+            vel_p=float(getattr(cfg, "vel_p", 2.0)),
+            accel_z_max_mps2=float(getattr(cfg, "accel_z_max_mps2", 1.0)),
+            jerk_z_max_mps3=float(getattr(cfg, "jerk_z_max_mps3", 5.0)),
+        )
+        return ArduCopterVehicle(params, n, dim)
+    raise SimError(f"vehicle model {kind!r} is not one of 'first-order', 'arducopter'")
 
 
 # ---------------------------------------------------------------------- wind
@@ -281,6 +588,9 @@ class SimSetup:
     attraction_edges: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), dtype=np.int64))
     attraction_gain: np.ndarray = field(default_factory=lambda: np.zeros(0))
     name: str = "custom"
+    #: the ``[vehicle]`` config (see :func:`vehicle_model`); None: the first-order model
+    #: with vehicle_tau_s and vehicle_a_max_mps2
+    vehicle: Any = None
 
     @property
     def n(self) -> int:
@@ -378,6 +688,7 @@ def setup_from_scenario(
         ),
         attraction_gain=np.array([a.k for a in att], dtype=np.float64),
         name=str(scenario.name),
+        vehicle=scenario.vehicle,
     )
 
 
@@ -720,6 +1031,11 @@ def simulate_setup(setup: SimSetup) -> SimResult:
 
     pos = np.array(setup.start_pos_m, dtype=np.float64)
     vel = np.zeros((n, 2))
+    vehicles = (
+        FirstOrderVehicle(setup.vehicle_tau_s, setup.vehicle_a_max_mps2)
+        if setup.vehicle is None
+        else vehicle_model(setup.vehicle, n, 2)
+    )
     u_prev = np.zeros((n, 2))
     u_ref = np.zeros((n, 2))
 
@@ -855,15 +1171,7 @@ def simulate_setup(setup: SimSetup) -> SimResult:
         # --- physics
         if k < steps:
             dist_w = wind.disturbance_mps(float(t), n)
-            pos, vel = vehicle_step(
-                pos,
-                vel,
-                u,
-                dist_w,
-                dt_s,
-                tau_s=setup.vehicle_tau_s,
-                a_max_mps2=setup.vehicle_a_max_mps2,
-            )
+            pos, vel = vehicles.step(pos, vel, u, dist_w, t_s=float(t), dt_s=dt_s)
 
     return SimResult(
         t_s=t_out,

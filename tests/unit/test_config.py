@@ -137,3 +137,62 @@ def test_no_such_file_or_name(tmp_path: Path) -> None:
         load_scenario(tmp_path / "nope.toml")
     with pytest.raises(ConfigError, match=r"no built-in scenario.*paper"):
         load_scenario("papr")
+
+
+# ------------------------------------------------------------------ [vehicle]
+
+_VEHICLE = re.search(r"\[vehicle\]\n(?:[^\[\n][^\n]*\n)*", PAPER)
+
+
+def _with_vehicle(body: str) -> str:
+    assert _VEHICLE is not None
+    return PAPER.replace(_VEHICLE.group(0), f"[vehicle]\n{body}\n", 1)
+
+
+def test_vehicle_model_default_is_arducopter() -> None:
+    sc = parse_scenario(_with_vehicle(""), source="s.toml")
+    assert sc.vehicle.model == "arducopter"
+    assert sc.vehicle.delay_s > 0 and sc.vehicle.jerk_max_mps3 > 0
+
+
+def test_vehicle_first_order_kept_for_old_scenarios() -> None:
+    # a [vehicle] with only the first-order keys (every scenario before the ArduCopter
+    # model) keeps its meaning
+    sc = parse_scenario(_with_vehicle("tau_s = 0.25\na_max_mps2 = 3.5"), source="s.toml")
+    assert (sc.vehicle.model, sc.vehicle.tau_s, sc.vehicle.a_max_mps2) == ("first-order", 0.25, 3.5)
+    sc = parse_scenario(_with_vehicle('model = "first-order"'), source="s.toml")
+    assert (sc.vehicle.tau_s, sc.vehicle.a_max_mps2) == (0.3, 4.0)
+
+
+def test_vehicle_arducopter_keys() -> None:
+    sc = parse_scenario(_with_vehicle(
+        'model = "arducopter"\ndelay_s = 0.2\naccel_max_mps2 = 2.0\njerk_max_mps3 = 8.0\n'
+        "lag_s = 0.1\npos_p = 0.5\nvel_p = 3.0\naccel_z_max_mps2 = 1.5\njerk_z_max_mps3 = 4.0"),
+        source="s.toml")
+    v = sc.vehicle
+    assert (v.delay_s, v.accel_max_mps2, v.jerk_max_mps3, v.lag_s, v.pos_p, v.vel_p,
+            v.accel_z_max_mps2, v.jerk_z_max_mps3) == (0.2, 2.0, 8.0, 0.1, 0.5, 3.0, 1.5, 4.0)
+
+
+def test_vehicle_refusals() -> None:
+    _refused(_with_vehicle('model = "px4"'), r"vehicle\.model",
+             "one of 'first-order', 'arducopter'")
+    _refused(_with_vehicle('model = "arducopter"\ntau_s = 0.3'), r"vehicle\.tau_s",
+             "key of model 'first-order', not of model 'arducopter'", "delay_s")
+    _refused(_with_vehicle('model = "first-order"\njerk_max_mps3 = 5.0'),
+             r"vehicle\.jerk_max_mps3", "not of model 'first-order'")
+    _refused(_with_vehicle("delay_s = -0.1"), r"vehicle\.delay_s", "≥ 0")
+    _refused(_with_vehicle("delay_s = 3.0"), r"vehicle\.delay_s", "≤ 2 s")
+    _refused(_with_vehicle("accel_max_mps2 = 0.0"), r"vehicle\.accel_max_mps2", "> 0")
+    _refused(_with_vehicle('jerk_max_mps3 = "5"'), r"vehicle\.jerk_max_mps3", "expected a number")
+    _refused(_with_vehicle("jerk_mps3 = 5.0"), r"vehicle\.jerk_mps3", "unknown key",
+             "did you mean 'jerk_max_mps3'")
+
+
+def test_vehicle_dump_round_trip() -> None:
+    from swarm.config import dump_scenario
+
+    for body in ("", "tau_s = 0.2\na_max_mps2 = 3.0"):
+        base = parse_scenario(_with_vehicle(body), source="s.toml")
+        text = dump_scenario(name="rt", agents=base.agents, edges=base.edges, base=base)
+        assert parse_scenario(text, source="rt.toml").vehicle == base.vehicle

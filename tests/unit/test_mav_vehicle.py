@@ -251,3 +251,40 @@ def test_uwb_slots_widen_with_speed_and_hold_one_tag_of_few(fleet16) -> None:
             assert fleet._uwb_group == want, (n, speed)
         finally:
             fleet.close()
+
+
+def test_fleet_flies_the_scenarios_vehicle_model() -> None:
+    """Fleet.step moves a GUIDED copter with the [vehicle] model of swarm.sim: the
+    ArduCopter model's dead time and jerk-limited rise, the same numbers as the model."""
+    import numpy as np
+
+    from agents.launch import free_udp_base
+    from bridges.vehicle import Fleet
+    from swarm import sim
+    from swarm.config import VehicleConfig, load_scenario
+
+    scenario = load_scenario("paper")
+    model = VehicleConfig(model="arducopter", delay_s=0.1)
+    fleet = Fleet(scenario, params=VehicleParams(model=model), base_port=free_udp_base(4))
+    try:
+        v = fleet.vehicles[0]
+        v.mode, v.armed, v.flying = "GUIDED", True, True
+        v.pos_m[2] = 5.0
+        v.sp = type(v.sp)(vel_enu_mps=np.array([1.0, 0.0, 0.0]), t_s=0.0)
+        v.guided_expired = False
+        east = []
+        for k in range(1, 201):  # 2 s in 10 ms ticks, as the run loop's
+            fleet.step(k * 0.01)
+            east.append(v.vel_mps[0])
+        ref = sim.vehicle_model(model, 1, 3)
+        pos, vel, want = np.zeros((1, 3)), np.zeros((1, 3)), []
+        for k in range(200):
+            pos, vel = ref.step(pos, vel, np.array([[1.0, 0.0, 0.0]]), np.zeros((1, 3)),
+                                t_s=k * 0.01, dt_s=0.01)
+            want.append(vel[0, 0])
+        np.testing.assert_allclose(east, want, atol=1e-9)
+        assert east[9] == 0.0 and 0.5 < east[-1] < 1.01  # dead time, then the rise
+        for other in fleet.vehicles[1:]:  # on the ground: not moved
+            assert np.all(other.vel_mps == 0.0)
+    finally:
+        fleet.close()

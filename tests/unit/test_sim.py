@@ -51,6 +51,86 @@ def test_vehicle_first_order_response_and_accel_limit():
         sim.vehicle_step(pos, vel, cmd, cmd, dt, tau_s=0.0, a_max_mps2=1.0)
 
 
+def _fly(model, cmd_of_t, *, n: int = 1, dim: int = 2, dt: float = 0.02, t_end: float = 4.0):
+    """(t (K,), vel (K, n, dim), path accel (K, n, dim)) of model under cmd_of_t(t)."""
+    pos, vel = np.zeros((n, dim)), np.zeros((n, dim))
+    ts, vs, acc = [], [], []
+    t = 0.0
+    while t < t_end - 1e-9:
+        pos, vel = model.step(pos, vel, cmd_of_t(t), np.zeros((n, dim)), t_s=t, dt_s=dt)
+        t += dt
+        ts.append(t)
+        vs.append(vel.copy())
+        acc.append(model.path_acc_mps2.copy())
+    return np.array(ts), np.array(vs), np.array(acc)
+
+
+def test_arducopter_model_dead_time_limits_and_settling():
+    p = sim.ArduCopterParams(delay_s=0.1, accel_max_mps2=2.5, jerk_max_mps3=5.0, lag_s=0.1)
+    veh = sim.ArduCopterVehicle(p, 1, 2)
+    t, v, a = _fly(veh, lambda t: np.array([[3.0, 0.0]]), t_end=6.0)
+    assert np.all(v[t <= 0.1 + 1e-9] == 0.0)  # nothing moves within the dead time
+    assert v[t > 0.2, 0, 0].min() > 0  # then it does
+    # the kinematic path: |a| ≤ A, |da/dt| ≤ J (ArduPilot's shaping)
+    assert np.abs(a).max() <= 2.5 + 1e-9
+    assert np.abs(np.diff(a[:, 0, 0])).max() <= 5.0 * 0.02 + 1e-9
+    assert v[-1, 0, 0] == pytest.approx(3.0, abs=0.02)  # settles on the setpoint
+    assert v[:, 0, 1] == pytest.approx(0.0)  # and only along the step
+
+
+def test_arducopter_model_is_vectorised_and_resets():
+    p = sim.ArduCopterParams()
+    cmds = np.array([[1.0, 0.0], [0.0, -2.0], [0.5, 0.5]])
+    together = _fly(sim.ArduCopterVehicle(p, 3, 2), lambda t: cmds, n=3)[1]
+    for i in range(3):
+        alone = _fly(sim.ArduCopterVehicle(p, 1, 2), lambda t, i=i: cmds[i : i + 1])[1]
+        np.testing.assert_allclose(together[:, i], alone[:, 0], atol=1e-12)
+    # 3-D: the vertical axis has its own (A_z, J_z) and does not couple into xy
+    veh = sim.ArduCopterVehicle(p, 1, 3)
+    _, v, a = _fly(veh, lambda t: np.array([[0.0, 0.0, 2.0]]), dim=3, t_end=5.0)
+    assert np.abs(a[:, 0, 2]).max() <= p.accel_z_max_mps2 + 1e-9
+    assert np.all(v[:, 0, :2] == 0.0) and v[-1, 0, 2] == pytest.approx(2.0, abs=0.05)
+    # reset: the path restarts at the given velocity (a vehicle put back on the ground)
+    veh.reset(np.array([True]), np.zeros((1, 3)))
+    assert np.all(veh.path_vel_mps == 0) and np.all(veh.path_acc_mps2 == 0)
+    with pytest.raises(ValueError, match="backwards"):
+        veh.step(np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)), t_s=1.0,
+                 dt_s=0.02)
+    with pytest.raises(ValueError, match="shape"):
+        veh.step(np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((2, 3)), np.zeros((1, 3)), t_s=9.0,
+                 dt_s=0.02)
+    with pytest.raises(ValueError, match="jerk_max_mps3"):
+        sim.ArduCopterParams(jerk_max_mps3=0.0)
+
+
+def test_arducopter_model_brakes_before_turning():
+    # flying east at 2 m/s, commanded north: ArduPilot's corner limit keeps |a| ≤ A, with
+    # braking of the along-track speed first (limit_accel_corner_xy)
+    p = sim.ArduCopterParams(delay_s=0.0)
+    veh = sim.ArduCopterVehicle(p, 1, 2)
+    _fly(veh, lambda t: np.array([[2.0, 0.0]]), t_end=5.0)
+    pos, vel = np.zeros((1, 2)), veh.track_vel_mps.copy()
+    east = []
+    for k in range(250):
+        pos, vel = veh.step(pos, vel, np.array([[0.0, 2.0]]), np.zeros((1, 2)),
+                            t_s=5.0 + k * 0.02, dt_s=0.02)
+        assert np.linalg.norm(veh.path_acc_mps2) <= p.accel_max_mps2 + 1e-9
+        east.append(veh.path_vel_mps[0, 0])
+    # the path brakes east to a stop while it gains speed north (no swing past zero)
+    assert min(east) > -0.05 and abs(east[-1]) < 1e-3
+    np.testing.assert_allclose(vel[0], [0.0, 2.0], atol=0.05)
+
+
+def test_vehicle_model_from_config():
+    from swarm.config import VehicleConfig
+
+    assert isinstance(sim.vehicle_model(VehicleConfig(), 2, 2), sim.ArduCopterVehicle)
+    fo = sim.vehicle_model(VehicleConfig(model="first-order", tau_s=0.2), 2, 2)
+    assert isinstance(fo, sim.FirstOrderVehicle) and fo.tau_s == 0.2
+    with pytest.raises(ValueError, match="not one of"):
+        sim.vehicle_model(VehicleConfig(model="px4"), 2, 2)
+
+
 def test_wind_peak_after_rejection_and_gustiness():
     cfg = sim.WindParams(gust_max_mps=4.5, mean_mps=(1.0, 0.0), rejection=0.11, correlation_s=3.0)
     w = sim.WindModel(cfg, np.random.default_rng(2))
