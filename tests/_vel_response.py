@@ -640,6 +640,43 @@ def rms_error(resp: Response, vel: np.ndarray) -> float:
     return float(np.sqrt(np.mean((vel - resp.vel) ** 2)))
 
 
+def table(resp: Response, model: Any) -> str:
+    """README's table: SITL (resp) against ``model`` replayed on the same setpoints."""
+    vel = replay(model, resp, dt_s=0.02)
+    a_steps, b_steps = step_metrics(resp), step_metrics(resp, vel)
+    groups: dict[str, list[tuple[StepMetrics, StepMetrics]]] = {}
+    for a, b in zip(a_steps, b_steps, strict=True):
+        size = abs(a.end_mps - a.start_mps)
+        kind = "up/down" if a.axis == 2 else ("reversal" if a.start_mps * a.end_mps < 0 else
+                                               "from/to hover")
+        groups.setdefault(f"{size:g} m/s {kind}", []).append((a, b))
+
+    def rng(xs: list[float], scale: float = 1.0, fmt: str = "{:.2f}") -> str:
+        lo, hi = fmt.format(min(xs) * scale), fmt.format(max(xs) * scale)
+        return lo if lo == hi else f"{lo}–{hi}"
+
+    lines = ["| step (n) | 10 % SITL / model (s) | 50 % SITL / model (s) | "
+             "90 % SITL / model (s) | overshoot SITL / model |", "|---|---|---|---|---|"]
+    for name, pairs in sorted(groups.items(), key=lambda kv: (kv[0].endswith("up/down"),
+                                                              float(kv[0].split()[0]))):
+        cells = [f"{name} ({len(pairs)})"]
+        for attr in ("t10_s", "t50_s", "t90_s"):
+            cells.append(f"{rng([getattr(a, attr) for a, _ in pairs])} / "
+                         f"{rng([getattr(b, attr) for _, b in pairs])}")
+        cells.append(f"{rng([a.overshoot for a, _ in pairs], 100, '{:.0f}')} % / "
+                     f"{rng([b.overshoot for _, b in pairs], 100, '{:.0f}')} %")
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += ["", "| sinusoid | ω (rad/s) | gain SITL / model | phase SITL / model | "
+              "equivalent lag SITL / model (s) |", "|---|---|---|---|---|"]
+    for fa, fb in zip(freq_metrics(resp), freq_metrics(resp, vel), strict=True):
+        lines.append(f"| {fa.name} | {fa.omega_radps:.2f} | {fa.gain:.2f} / {fb.gain:.2f} | "
+                     f"{math.degrees(fa.phase_rad):.0f}° / {math.degrees(fb.phase_rad):.0f}° | "
+                     f"{fa.lag_s:.2f} / {fb.lag_s:.2f} |")
+    lines.append("")
+    lines.append(f"RMS velocity error over the flight: {rms_error(resp, vel):.3f} m/s")
+    return "\n".join(lines)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -651,7 +688,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     r.add_argument("--sequence", choices=sorted(SEQUENCES), default="identify")
     r.add_argument("--out", required=True)
     r.add_argument("--workdir", default="/tmp/vel_response_sitl")
+    tb = sub.add_parser("table", help="SITL dataset against the ArduCopter model: README table")
+    tb.add_argument("data", help="a dataset CSV (.csv or .csv.gz)")
+    tb.add_argument("--scenario", help="take [vehicle] from this scenario (default: the "
+                    "ArduCopter model's calibrated defaults)")
     a = p.parse_args(argv)
+    if a.cmd == "table":
+        from swarm.config import VehicleConfig, load_scenario
+
+        model = load_scenario(a.scenario).vehicle if a.scenario else VehicleConfig()
+        print(table(load_csv(Path(a.data)), model))
+        return 0
 
     def _stop(signum: int, frame: object) -> None:
         raise SystemExit(128 + signum)  # unwinds through sitl()'s finally: SITL stopped
