@@ -150,6 +150,10 @@ def _with_vehicle(body: str) -> str:
 
 
 def test_vehicle_model_default_is_arducopter() -> None:
+    from swarm.config import VehicleConfig
+
+    for name in builtin_scenarios():  # the calibrated model, tests/unit/test_vehicle_model.py
+        assert load_scenario(name).vehicle == VehicleConfig(), name
     sc = parse_scenario(_with_vehicle(""), source="s.toml")
     assert sc.vehicle.model == "arducopter"
     assert sc.vehicle.delay_s > 0 and sc.vehicle.jerk_max_mps3 > 0
