@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from swarm.keys import validate_id
+from swarm.sim import ARDUCOPTER_KEYS, ArduCopterParams
 
 __all__ = [
     "VEHICLE_MODEL_KEYS",
@@ -136,8 +137,7 @@ class ReferenceConfig:
 #: The vehicle models a ``[vehicle]`` table can name, and the keys each one takes.
 VEHICLE_MODEL_KEYS: dict[str, tuple[str, ...]] = {
     "first-order": ("tau_s", "a_max_mps2"),
-    "arducopter": ("delay_s", "accel_max_mps2", "jerk_max_mps3", "lag_s", "pos_p", "vel_p",
-                   "accel_z_max_mps2", "jerk_z_max_mps3"),
+    "arducopter": ARDUCOPTER_KEYS,
 }
 
 
@@ -157,14 +157,15 @@ class VehicleConfig:
     model: str = "arducopter"
     tau_s: float = 0.3
     a_max_mps2: float = 4.0
-    delay_s: float = 0.05
-    accel_max_mps2: float = 2.5
-    jerk_max_mps3: float = 5.0
-    lag_s: float = 0.08
-    pos_p: float = 1.0
-    vel_p: float = 2.0
-    accel_z_max_mps2: float = 1.0
-    jerk_z_max_mps3: float = 5.0
+    # the calibrated values live with the model (one place)
+    delay_s: float = ArduCopterParams.delay_s
+    accel_max_mps2: float = ArduCopterParams.accel_max_mps2
+    jerk_max_mps3: float = ArduCopterParams.jerk_max_mps3
+    lag_s: float = ArduCopterParams.lag_s
+    pos_p: float = ArduCopterParams.pos_p
+    vel_p: float = ArduCopterParams.vel_p
+    accel_z_max_mps2: float = ArduCopterParams.accel_z_max_mps2
+    jerk_z_max_mps3: float = ArduCopterParams.jerk_z_max_mps3
 
 
 @dataclass(frozen=True)

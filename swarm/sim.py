@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -41,6 +41,7 @@ import numpy as np
 from swarm import control, fov
 
 __all__ = [
+    "ARDUCOPTER_KEYS",
     "ArduCopterParams",
     "ArduCopterVehicle",
     "FirstOrderVehicle",
@@ -201,6 +202,12 @@ class ArduCopterParams:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise SimError(f"vehicle model 'arducopter': {name} must be >= 0, got {v}")
+
+
+#: The [vehicle] keys of model "arducopter": every ArduCopterParams field but the step size.
+ARDUCOPTER_KEYS: tuple[str, ...] = tuple(
+    f.name for f in fields(ArduCopterParams) if f.name != "substep_s"
+)
 
 
 class FirstOrderVehicle:
@@ -394,15 +401,12 @@ def vehicle_model(cfg: Any, n: int, dim: int) -> FirstOrderVehicle | ArduCopterV
     if kind == "first-order":
         return FirstOrderVehicle(float(cfg.tau_s), float(cfg.a_max_mps2))
     if kind == "arducopter":
+        d = ArduCopterParams()
         params = ArduCopterParams(
-            delay_s=float(cfg.delay_s),
-            accel_max_mps2=float(cfg.accel_max_mps2),
-            jerk_max_mps3=float(cfg.jerk_max_mps3),
-            lag_s=float(cfg.lag_s),
-            pos_p=float(getattr(cfg, "pos_p", 1.0)),
-            vel_p=float(getattr(cfg, "vel_p", 2.0)),
-            accel_z_max_mps2=float(getattr(cfg, "accel_z_max_mps2", 1.0)),
-            jerk_z_max_mps3=float(getattr(cfg, "jerk_z_max_mps3", 5.0)),
+            **{
+                k: float(getattr(cfg, k, getattr(d, k)))
+                for k in ARDUCOPTER_KEYS
+            }
         )
         return ArduCopterVehicle(params, n, dim)
     raise SimError(f"vehicle model {kind!r} is not one of 'first-order', 'arducopter'")
