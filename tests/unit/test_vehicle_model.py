@@ -91,3 +91,28 @@ def test_first_order_model_does_not(sitl: vr.Response) -> None:
     misses = _misses(sitl, VehicleConfig(model="first-order", tau_s=0.3, a_max_mps2=4.0))
     assert any(m.startswith("RMS") for m in misses)
     assert sum("t50" in m for m in misses) >= 10
+
+
+def test_the_measures_on_known_signals() -> None:
+    """The rise times and the gain/phase fit read signals whose answer is known."""
+    t = np.arange(0.0, 40.0, 0.02)
+    # a step to 2 m/s east at t = 1 s, answered by an exact first-order lag τ = 0.4 s
+    sp = np.zeros((t.size, 3))
+    sp[t >= 1.0, 0] = 2.0
+    sp_t = np.where(t >= 1.0, 1.0, 0.0)
+    vel = np.zeros((t.size, 3))
+    vel[:, 0] = np.where(t >= 1.0, 2.0 * (1 - np.exp(-(t - 1.0) / 0.4)), 0.0)
+    (m,) = vr.step_metrics(vr.Response(t, sp_t, sp, vel, np.zeros(t.size), ()))
+    assert (m.axis, m.start_mps, m.end_mps) == (0, 0.0, 2.0)
+    for got, q in ((m.t10_s, 0.1), (m.t50_s, 0.5), (m.t90_s, 0.9)):
+        assert got == pytest.approx(-0.4 * math.log(1 - q), abs=2e-3)
+    assert m.overshoot == 0.0
+    # a 4 s sinusoid answered with gain 0.8 and a 0.3 s delay
+    w = 2 * math.pi / 4.0
+    sp = np.zeros((t.size, 3))
+    sp[:, 1] = np.sin(w * t)
+    vel = np.zeros((t.size, 3))
+    vel[:, 1] = 0.8 * np.sin(w * (t - 0.3))
+    resp = vr.Response(t, t, sp, vel, np.zeros(t.size), (("sin N 1 m/s 4 s", 0.0, 40.0),))
+    (f,) = vr.freq_metrics(resp)
+    assert f.gain == pytest.approx(0.8, abs=1e-6) and f.lag_s == pytest.approx(0.3, abs=1e-6)
