@@ -28,7 +28,12 @@ from typing import Any
 import numpy as np
 
 from swarm.keys import validate_id
-from swarm.sim import ARDUCOPTER_KEYS, ArduCopterParams
+from swarm.sim import (
+    ARDUCOPTER_KEYS,
+    ARDUCOPTER_MAX_LAG_POS_P,
+    ARDUCOPTER_RANGES,
+    ArduCopterParams,
+)
 
 __all__ = [
     "VEHICLE_MODEL_KEYS",
@@ -151,7 +156,8 @@ class VehicleConfig:
     ``accel_z_max_mps2`` / ``jerk_z_max_mps3`` vertically) and the airframe's tracking
     lag ``lag_s``. ``model = "first-order"``: the older model, a first-order response τ
     (``tau_s``) with an acceleration limit (``a_max_mps2``); a table with only those keys
-    (scenarios written before the ArduCopter model) is first-order.
+    (scenarios written before the ArduCopter model) is first-order. The ArduCopter terms'
+    ranges are ``swarm.sim.ARDUCOPTER_RANGES``.
     """
 
     model: str = "arducopter"
@@ -496,16 +502,17 @@ def _vehicle(vt: _Table) -> VehicleConfig:
                 raise vt.err(k, f"is a key of model {other!r}, not of model {model!r} "
                                 f"(its keys: {', '.join(VEHICLE_MODEL_KEYS[model])})")
     values: dict[str, float] = {}
-    non_negative = ("delay_s", "lag_s", "pos_p", "vel_p")
     for k in VEHICLE_MODEL_KEYS[model]:
-        values[k] = vt.number(k, getattr(default, k),
-                              _non_negative if k in non_negative else _positive)
-    if model == "arducopter":
-        if values["delay_s"] > 2.0:
-            raise vt.err("delay_s", f"must be ≤ 2 s (a dead time, not a timeout), got "
-                                    f"{values['delay_s']:g}")
-        if values["lag_s"] > 5.0:
-            raise vt.err("lag_s", f"must be ≤ 5 s, got {values['lag_s']:g}")
+        if model == "arducopter":
+            lo, hi = ARDUCOPTER_RANGES[k]
+            check = _within(lo, hi)
+        else:
+            check = _positive
+        values[k] = vt.number(k, getattr(default, k), check)
+    if model == "arducopter" and values["lag_s"] * values["pos_p"] > ARDUCOPTER_MAX_LAG_POS_P:
+        raise vt.err("lag_s", f"lag_s × pos_p must be ≤ {ARDUCOPTER_MAX_LAG_POS_P:g} (the "
+                              "tracking loop is unstable from 1), got "
+                              f"{values['lag_s']:g} × {values['pos_p']:g}")
     vt.finish()
     return VehicleConfig(model=model, **values)
 

@@ -42,6 +42,7 @@ from swarm import control, fov
 
 __all__ = [
     "ARDUCOPTER_KEYS",
+    "ARDUCOPTER_RANGES",
     "ArduCopterParams",
     "ArduCopterVehicle",
     "FirstOrderVehicle",
@@ -193,15 +194,41 @@ class ArduCopterParams:
     substep_s: float = 0.02
 
     def __post_init__(self) -> None:
-        for name in ("accel_max_mps2", "jerk_max_mps3", "accel_z_max_mps2", "jerk_z_max_mps3",
-                     "substep_s"):
+        for name, (lo, hi) in ARDUCOPTER_RANGES.items():
             v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise SimError(f"vehicle model 'arducopter': {name} must be > 0, got {v}")
-        for name in ("delay_s", "lag_s", "pos_p", "vel_p"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0):
-                raise SimError(f"vehicle model 'arducopter': {name} must be >= 0, got {v}")
+            if not (math.isfinite(v) and lo <= v <= hi):
+                raise SimError(
+                    f"vehicle model 'arducopter': {name} must be in [{lo:g}, {hi:g}], got {v}"
+                )
+        if self.lag_s * self.pos_p > ARDUCOPTER_MAX_LAG_POS_P:
+            raise SimError(
+                f"vehicle model 'arducopter': lag_s × pos_p must be ≤ "
+                f"{ARDUCOPTER_MAX_LAG_POS_P:g} (the tracking loop is unstable from 1), got "
+                f"{self.lag_s:g} × {self.pos_p:g}"
+            )
+        if not (math.isfinite(self.substep_s) and 1e-4 <= self.substep_s <= 0.05):
+            raise SimError(f"vehicle model 'arducopter': substep_s must be in [1e-4, 0.05], "
+                           f"got {self.substep_s}")
+
+
+#: The tracking loop (lag_s·s³ + s² + vel_p·s + vel_p·pos_p) is stable only for
+#: lag_s·pos_p < 1 (Routh); the model asks for a margin of 2.
+ARDUCOPTER_MAX_LAG_POS_P = 0.5
+
+#: The range each ArduCopter model term may take: wider than ArduPilot's own parameter
+#: ranges (WPNAV_ACCEL 0.5-5 m/s², PSC_JERK_XY 1-20 m/s³, PSC_POSXY_P 0.5-2, PSC_VELXY_P
+#: 0.1-6), narrow enough that the shaping's gain J/A and the loops stay finite and stable
+#: at the 20 ms step (vel_p·h ≤ 0.4); lag_s and pos_p also obey ARDUCOPTER_MAX_LAG_POS_P.
+ARDUCOPTER_RANGES: dict[str, tuple[float, float]] = {
+    "delay_s": (0.0, 2.0),
+    "accel_max_mps2": (0.05, 20.0),
+    "jerk_max_mps3": (0.1, 100.0),
+    "lag_s": (0.0, 1.0),
+    "pos_p": (0.0, 5.0),
+    "vel_p": (0.0, 20.0),
+    "accel_z_max_mps2": (0.05, 20.0),
+    "jerk_z_max_mps3": (0.1, 100.0),
+}
 
 
 #: The [vehicle] keys of model "arducopter": every ArduCopterParams field but the step size.

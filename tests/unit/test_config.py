@@ -185,9 +185,15 @@ def test_vehicle_refusals() -> None:
              "key of model 'first-order', not of model 'arducopter'", "delay_s")
     _refused(_with_vehicle('model = "first-order"\njerk_max_mps3 = 5.0'),
              r"vehicle\.jerk_max_mps3", "not of model 'first-order'")
-    _refused(_with_vehicle("delay_s = -0.1"), r"vehicle\.delay_s", "≥ 0")
-    _refused(_with_vehicle("delay_s = 3.0"), r"vehicle\.delay_s", "≤ 2 s")
-    _refused(_with_vehicle("accel_max_mps2 = 0.0"), r"vehicle\.accel_max_mps2", "> 0")
+    _refused(_with_vehicle("delay_s = -0.1"), r"vehicle\.delay_s", r"\[0, 2\]")
+    _refused(_with_vehicle("delay_s = 3.0"), r"vehicle\.delay_s", r"\[0, 2\]")
+    _refused(_with_vehicle("accel_max_mps2 = 0.0"), r"vehicle\.accel_max_mps2", r"\[0.05, 20\]")
+    # a gain J/A that underflows, a loop gain that would go unstable at the 20 ms step
+    _refused(_with_vehicle("jerk_max_mps3 = 1e-300"), r"vehicle\.jerk_max_mps3", r"\[0.1, 100\]")
+    _refused(_with_vehicle("vel_p = 1e300"), r"vehicle\.vel_p", r"\[0, 20\]")
+    _refused(_with_vehicle("lag_s = 0.6\npos_p = 1.0"), r"vehicle\.lag_s", r"lag_s × pos_p",
+             "unstable")
+    _refused(_with_vehicle('model = "first-order"\ntau_s = 0.0'), r"vehicle\.tau_s", "> 0")
     _refused(_with_vehicle('jerk_max_mps3 = "5"'), r"vehicle\.jerk_max_mps3", "expected a number")
     _refused(_with_vehicle("jerk_mps3 = 5.0"), r"vehicle\.jerk_mps3", "unknown key",
              "did you mean 'jerk_max_mps3'")

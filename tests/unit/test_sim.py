@@ -101,6 +101,30 @@ def test_arducopter_model_is_vectorised_and_resets():
                  dt_s=0.02)
     with pytest.raises(ValueError, match="jerk_max_mps3"):
         sim.ArduCopterParams(jerk_max_mps3=0.0)
+    with pytest.raises(ValueError, match=r"vel_p must be in \[0, 20\]"):
+        sim.ArduCopterParams(vel_p=math.inf)
+
+
+def test_arducopter_model_stays_finite_at_the_ends_of_its_ranges():
+    import itertools
+
+    keys = list(sim.ARDUCOPTER_RANGES)
+    rng = np.random.default_rng(3)
+    corners = [dict(zip(keys, c, strict=True)) for c in itertools.product(
+        *[sim.ARDUCOPTER_RANGES[k] for k in keys])]
+    for values in [corners[i] for i in rng.choice(len(corners), 64, replace=False)]:
+        if values["lag_s"] * values["pos_p"] > sim.ARDUCOPTER_MAX_LAG_POS_P:
+            with pytest.raises(ValueError, match="unstable"):
+                sim.ArduCopterParams(**values)
+            continue
+        veh = sim.ArduCopterVehicle(sim.ArduCopterParams(**values), 1, 3)
+        _, v, _ = _fly(veh, lambda t: np.array([[3.0, -3.0, 2.0]]), dim=3, t_end=20.0)
+        assert np.all(np.isfinite(v)), values
+        assert np.abs(v).max() < 50.0, values
+    # the stability edge itself: inside it a step settles, beyond it the loop would diverge
+    veh = sim.ArduCopterVehicle(sim.ArduCopterParams(lag_s=0.5, pos_p=1.0, vel_p=20.0), 1, 2)
+    _, v, _ = _fly(veh, lambda t: np.array([[1.0, 0.0]]), t_end=40.0)
+    assert v[-1, 0, 0] == pytest.approx(1.0, abs=0.02)
 
 
 def test_arducopter_model_brakes_before_turning():
