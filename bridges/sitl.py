@@ -605,9 +605,10 @@ class SitlTags:
     and the scenario's ``[noise]``) and :class:`bridges.vehicle.UwbPublisher` (the ``uwb``
     samples). Tag k's sample at slot time s is its last truth moved on by its velocity to
     s, plus the tag's noise offset; it is stamped ``t0 + s`` on the epoch clock (``t0``:
-    the wall time at which this process started its schedule). A tag whose truth is
-    missing or older than :data:`MAX_TRUTH_AGE_S` at its slot gives no sample (counted
-    in ``stale``).
+    the wall time at which this process started its schedule). A tag gives no sample
+    while its SITL has sent no truth yet (counted in ``missing``: SERIAL1 opens only once
+    the bridge is on SERIAL0) or when its truth is older than :data:`MAX_TRUTH_AGE_S` at
+    its slot (``stale``).
     """
 
     def __init__(self, scenario: Any, links: Sequence[TruthLink], sink: Any, *,
@@ -624,6 +625,7 @@ class SitlTags:
         self.tags = UwbTags(UwbNoise(scenario.noise, rng), len(links), min_slot_s=UWB_MIN_SLOT_S)
         self.sink = sink
         self.stale = [0] * len(links)
+        self.missing = [0] * len(links)
         self.published = [0] * len(links)
         self._t0_mono_ns = time.monotonic_ns()
         self._t0_epoch_ns = time.time_ns()
@@ -635,8 +637,11 @@ class SitlTags:
         for k, slot_s, offset_m in self.tags.due(self.t_s()):
             truth = self.links[k].truth
             slot_mono_ns = self._t0_mono_ns + round(slot_s * 1e9)
-            age_s = None if truth is None else (slot_mono_ns - truth.t_mono_ns) / 1e9
-            if truth is None or age_s is None or age_s > MAX_TRUTH_AGE_S:
+            if truth is None:
+                self.missing[k] += 1
+                continue
+            age_s = (slot_mono_ns - truth.t_mono_ns) / 1e9
+            if age_s > MAX_TRUTH_AGE_S:
                 self.stale[k] += 1
                 continue
             pos_m = truth.pos_m + truth.vel_mps * age_s + offset_m
@@ -687,7 +692,7 @@ class SitlTags:
                 link.close()
 
     def stats(self) -> dict[str, Any]:
-        return {"published": self.published, "stale": self.stale,
+        return {"published": self.published, "missing": self.missing, "stale": self.stale,
                 "links": [link.stats() for link in self.links]}
 
 

@@ -360,4 +360,4 @@ def test_sitl_tags_extrapolate_truth_to_the_slot_and_skip_stale(monkeypatch) -> 
     _k, t_ns, pos = got[0]
     assert t_ns == tags._t0_epoch_ns  # the slot's time on the epoch clock
     assert pos == pytest.approx((1.0, 2.0, 5.0))  # sigma 0 in `paper`
-    assert tags.stale == [0, 1, 1, 1]
+    assert (tags.missing, tags.stale) == ([0, 1, 0, 1], [0, 0, 1, 0])
