@@ -5,7 +5,8 @@ Processes (each in its own process group, its log in ``<out>/logs/<name>.log``):
 - the simulated vehicles (``swarm vehicles``, one process; skipped with ``--mavlink``),
   or with ``--autopilot arducopter-sitl`` one ArduCopter SITL per UAV (the real firmware,
   ``bridges/sitl.py``: its own instance number, home at the UAV's start, directory
-  ``<out>/sitl/<agent>/``, the scenario's wind as SIM_WIND_* parameters) and, with
+  ``<out>/sitl/<agent>/``, the scenario's mean wind as SIM_WIND_* parameters), its gusts
+  (``swarm sitl-wind``, one process, when the scenario has any) and, with
   ``--position-source uwb``, their simulated UWB tags (``swarm sitl-tags``, one process),
 - one MAVLink bridge per UAV (``swarm bridge mavlink --arm --takeoff ALT``),
 - one agent per UAV (``swarm agent``),
@@ -430,6 +431,12 @@ class Launch:
             spec.write_parm()
             self._add(f"sitl-{spec.agent}", "sitl", spec.argv(), ready=sitl.ready_line,
                       cwd=spec.workdir)
+        if sitl.has_gusts(self.scenario.wind):
+            self._add("sitl-wind", "vehicles",
+                      swarm_argv("sitl-wind", "--scenario", self.cfg.scenario,
+                                 "--instances", ",".join(str(s.instance)
+                                                         for s in self.sitl_specs)),
+                      token=None, ready=_ready_word)
         if self.position_source == "uwb":
             self._add("sitl-tags", "vehicles",
                       swarm_argv("sitl-tags", "--scenario", self.cfg.scenario,

@@ -12,36 +12,41 @@ What lives here (the launcher only calls it):
 - the per-instance parameter file (:func:`wind_params`, :func:`parm_text`): the scenario's
   ``[wind]`` as SITL's ``SIM_WIND_*`` parameters;
 - ``swarm sitl-tags`` (:func:`tags_main`, :class:`SitlTags`): a simulated Pozyx tag per
-  UAV from its SITL's ground truth, for ``--position-source uwb``.
+  UAV from its SITL's ground truth, for ``--position-source uwb``;
+- ``swarm sitl-wind`` (:func:`wind_main`, :class:`SitlWind`): the scenario's gusts.
 
 Ports of instance N (ArduPilot's SITL, see ../shared/sitl/arducopter/README.md): MAVLink
 on TCP ``5760 + 10 N`` (SERIAL0, one client: the bridge), ``5762 + 10 N`` and
-``5763 + 10 N`` (SERIAL1/2: the ground-truth tags use SERIAL1), and UDP ``5500 + 10 N``
-to ``5505 + 10 N`` for its simulator's RC input and viewer outputs; it binds them on every
-interface. SERIAL0 blocks the whole SITL until a client connects ("Waiting for
-connection"); SERIAL1 and 2 open only after that.
+``5763 + 10 N`` (SERIAL1 and 2: the ground-truth tags use SERIAL1, the gusts SERIAL2),
+and UDP ``5500 + 10 N`` to ``5505 + 10 N`` for its simulator's RC input and viewer
+outputs; it binds them on every interface. SERIAL0 blocks the whole SITL until a client
+connects ("Waiting for connection"); SERIAL1 and 2 open only after that.
 
-Wind mapping (the scenario's :class:`swarm.config.WindConfig` -> SITL):
+Wind (the scenario's :class:`swarm.config.WindConfig` -> SITL). The same model and fields
+as ``swarm vehicles`` and the batch simulator, unscaled by ``rejection``: SITL blows the
+air at the airframe and ArduCopter's own loop does the rejecting that ``rejection``
+stands for in the simulators. The per-instance parameter file sets
 
 =================  ==========================================================================
-``SIM_WIND_SPD``   ``|mean_mps|``: the mean wind, m/s, *not* scaled by ``rejection`` (SITL
-                   blows the air at the airframe; ArduCopter's own loop does the rejecting
-                   that ``rejection`` stands for in ``swarm vehicles`` and the batch simulator)
+``SIM_WIND_SPD``   ``|mean_mps|``, m/s (until ``swarm sitl-wind`` takes over)
 ``SIM_WIND_DIR``   the bearing the mean wind comes FROM, degrees true:
                    ``atan2(-mean_e, -mean_n)`` mod 360 (a wind blowing east comes from 270)
-``SIM_WIND_TURB``  ``sqrt(2) * gust_max_mps / 3``: the same per-axis variance as the
-                   simulator's gusts (σ = gust_max/3 per axis). SITL's turbulence is a
-                   signed speed of standard deviation ``SIM_WIND_TURB`` (an IIR filter,
-                   ~40 ms) along an azimuth drawn afresh at every physics step, so its
-                   per-axis variance is TURB²/2, but its spectrum is close to white: it
-                   does not reproduce the simulator's correlation time ``correlation_s``
-                   nor ``shared_fraction`` (every instance draws its own), and it moves a
-                   copter far less than gusts of the same variance with a 3 s correlation.
-``SIM_WIND_TC``    1 s: how fast SITL's mean wind follows a change of SPD/DIR (the wind of
-                   a scenario is constant; this only ramps it in after boot)
+``SIM_WIND_TURB``  0: SITL's own turbulence (a signed speed, IIR-filtered over ~40 ms,
+                   along an azimuth drawn afresh at every physics step: nearly white) is
+                   off; the gusts are the simulator's, below
+``SIM_WIND_TC``    :data:`GUST_TC_S`: SITL low-passes its wind toward SIM_WIND_SPD/DIR with
+                   this time constant, smoothing the driver's steps
 ``SIM_WIND_T``     1: the full speed at every altitude (SITL's default square-root profile
                    gives only ~29 % of SIM_WIND_SPD at 5 m)
 =================  ==========================================================================
+
+and, when the scenario has gusts (``gust_max_mps > 0``), ``swarm sitl-wind``
+(:class:`SitlWind`) sets every instance's SIM_WIND_SPD/DIR each :data:`GUST_PERIOD_S` to
+that UAV's wind w_k(t) from :meth:`swarm.sim.WindModel.wind_mps`: the mean plus the
+shared and own Ornstein-Uhlenbeck gusts (σ = (gust_max − |mean|)/3 per axis,
+``correlation_s``, ``shared_fraction``), clipped at ``gust_max_mps``. What SITL does not
+share with the simulators: its wind acts on the airframe's drag and so through its
+dynamics, where the simulators subtract ``rejection × w`` from the velocity directly.
 """
 
 from __future__ import annotations
@@ -78,6 +83,8 @@ __all__ = [
     "serial_port",
     "sim_state_latlon_deg",
     "tags_main",
+    "wind_from_deg",
+    "wind_main",
     "wind_params",
 ]
 
@@ -95,8 +102,6 @@ _TCP_PORTS: Final[tuple[int, ...]] = (5760, 5762, 5763)
 _UDP_PORTS: Final[tuple[int, ...]] = (5500, 5501, 5502, 5503, 5504, 5505)
 #: SITL's line once SERIAL0 listens (it then waits for the bridge to connect).
 READY_WORDS: Final[tuple[str, ...]] = ("Waiting for connection", "SERIAL0 on TCP port")
-#: SIM_WIND_TC written for a scenario's (constant) wind, s: see the module docstring.
-WIND_TC_S: Final[float] = 1.0
 
 
 class SitlError(ValueError):
@@ -283,19 +288,23 @@ def lease_instances(count: int, *, limit: int = MAX_INSTANCES, lock_dir: Path | 
 
 # ---------------------------------------------------------------- wind and parm files
 def wind_params(wind: Any) -> dict[str, float]:
-    """The scenario's ``[wind]`` (a :class:`swarm.config.WindConfig`) as SITL parameters
-    (see the module docstring for the mapping and what it does not reproduce)."""
+    """The scenario's ``[wind]`` (a :class:`swarm.config.WindConfig`) as SITL's initial
+    wind parameters (see the module docstring: the mean; the gusts come from
+    ``swarm sitl-wind``)."""
     east, north = float(wind.mean_mps[0]), float(wind.mean_mps[1])
     speed = math.hypot(east, north)
-    from_deg = math.degrees(math.atan2(-east, -north)) % 360.0 if speed > 0 else 0.0
-    turb = math.sqrt(2.0) * float(wind.gust_max_mps) / 3.0
     return {
         "SIM_WIND_SPD": round(speed, 4),
-        "SIM_WIND_DIR": round(from_deg, 3),
-        "SIM_WIND_TURB": round(turb, 4),
-        "SIM_WIND_TC": WIND_TC_S,
+        "SIM_WIND_DIR": round(wind_from_deg(east, north), 3) if speed > 0 else 0.0,
+        "SIM_WIND_TURB": 0.0,
+        "SIM_WIND_TC": GUST_TC_S,
         "SIM_WIND_T": 1.0,
     }
+
+
+def has_gusts(wind: Any) -> bool:
+    """True when the scenario's wind varies (``swarm sitl-wind`` must drive SITL's)."""
+    return float(wind.gust_max_mps) > 0.0
 
 
 def parm_text(params: Mapping[str, float], *, comment: str = "") -> str:
@@ -428,67 +437,33 @@ class _SockWriter:
         self.sock.sendall(buf)
 
 
-@dataclass
-class Truth:
-    """One ground-truth sample: ``t_mono_ns`` (when it was taken, our CLOCK_MONOTONIC),
-    ``pos_m`` and ``vel_mps`` ((3,) ENU in the scenario frame)."""
+class SitlLink:
+    """A MAVLink client on one TCP serial port of one SITL instance.
 
-    t_mono_ns: int
-    pos_m: Any
-    vel_mps: Any
-
-
-class TruthLink:
-    """SERIAL1 of one SITL instance: its true position as SIM_STATE, and the link latency.
-
-    ``connect`` (non-blocking retries: the port opens only once the bridge is on SERIAL0),
-    then SIM_STATE is asked for with MAV_CMD_SET_MESSAGE_INTERVAL at ``rate_hz`` (again
-    until it streams) and TIMESYNC is sent every second.
-
-    Time stamp of a sample: SIM_STATE carries no time, so a sample is taken to be
-    ``latency`` older than its arrival (CLOCK_MONOTONIC when this process read it), with
-    ``latency`` = median over the last 15 TIMESYNC round trips / 2 (on this machine's
-    loopback 3-9 ms round trips while four SITL ran; the round trip also holds the
-    SITL's time to answer, up to one 400 Hz loop, so this errs on the old side by at most
-    ~1 ms). Arrival times are read per ``recv``: messages batched in one TCP segment share
-    one arrival.
+    :meth:`try_connect` retries without blocking for long (SERIAL1/2 open only once a
+    bridge is on SERIAL0); :meth:`read` parses what arrived (robust parsing: a bad packet
+    is counted, never acted on) and hands each message to :meth:`handle` with its arrival
+    time (CLOCK_MONOTONIC ns of the ``recv``); the autopilot to address is taken from its
+    HEARTBEAT (component 1, autopilot not MAV_AUTOPILOT_INVALID). Subclasses add what
+    they ask for (:meth:`maintain`, called every loop) and what they read.
     """
 
     def __init__(self, *, index: int, agent: str, host: str, port: int,
-                 origin: tuple[float, float, float], rate_hz: float,
-                 source_system: int = 254) -> None:
+                 source_system: int = 254, source_component: int = 190) -> None:
         from bridges._mav import LinkCounters, mavlink2
 
         self.index = index
         self.agent = agent
         self.host = host
         self.port = port
-        self.origin = origin
-        self.rate_hz = float(rate_hz)
-        self.source_system = int(source_system)
+        self.source = (int(source_system), int(source_component))
         self.sock: socket.socket | None = None
         self.mav: Any = None
         self._mavlink2 = mavlink2
         self.counters = LinkCounters()
         self.target: tuple[int, int] | None = None
-        self.truth: Truth | None = None
-        self.samples = 0
-        self.rtt_ns: list[int] = []
         self._next_try_mono = 0.0
-        self._next_sync_mono = 0.0
-        self._last_request_mono = -math.inf
         self.errors: list[str] = []
-
-    @property
-    def connected(self) -> bool:
-        return self.sock is not None
-
-    @property
-    def latency_ns(self) -> int:
-        if not self.rtt_ns:
-            return 0
-        ordered = sorted(self.rtt_ns)
-        return ordered[len(ordered) // 2] // 2
 
     def try_connect(self, now_mono: float) -> bool:
         """One bounded connection attempt when due; True once connected."""
@@ -504,7 +479,7 @@ class TruthLink:
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         sock.setblocking(False)
         self.sock = sock
-        self.mav = self._mavlink2.MAVLink(_SockWriter(sock), self.source_system, 190)
+        self.mav = self._mavlink2.MAVLink(_SockWriter(sock), *self.source)
         self.mav.robust_parsing = True
         return True
 
@@ -520,24 +495,17 @@ class TruthLink:
         self.errors.append(why)
         self.close()
 
-    def maintain(self, now_mono: float) -> None:
-        """Ask for SIM_STATE until it streams; TIMESYNC every second."""
+    def _send(self, what: Any) -> None:
+        """Call ``what(self.mav)`` to send; a broken link is dropped (and retried)."""
         if self.mav is None or self.target is None:
             return
-        R = self._mavlink2
-        streaming = self.truth is not None and (
-            time.monotonic_ns() - self.truth.t_mono_ns) < 1e9
         try:
-            if not streaming and now_mono - self._last_request_mono >= 1.0:
-                self._last_request_mono = now_mono
-                self.mav.command_long_send(self.target[0], self.target[1],
-                                           R.MAV_CMD_SET_MESSAGE_INTERVAL, 0, SIM_STATE_ID,
-                                           1e6 / self.rate_hz, 0, 0, 0, 0, 0)
-            if now_mono >= self._next_sync_mono:
-                self._next_sync_mono = now_mono + _TIMESYNC_PERIOD_S
-                self.mav.timesync_send(0, time.monotonic_ns())
+            what(self.mav)
         except OSError as err:
             self._drop(f"send: {err}")
+
+    def maintain(self, now_mono: float) -> None:
+        """Periodic requests (none here)."""
 
     def read(self) -> None:
         """Read what the socket has and handle each message (arrival = now)."""
@@ -567,16 +535,126 @@ class TruthLink:
                     self.counters.malformed += 1
 
     def handle(self, msg: Any, arrival_ns: int) -> None:
+        if (msg.get_type() == "HEARTBEAT" and self.target is None
+                and msg.get_srcComponent() == 1
+                and msg.autopilot != self._mavlink2.MAV_AUTOPILOT_INVALID):
+            self.target = (msg.get_srcSystem(), 1)
+
+    def stats(self) -> dict[str, Any]:
+        return {"agent": self.agent, "port": self.port, "received": self.counters.received,
+                "malformed": self.counters.malformed, "errors": self.errors[-3:]}
+
+
+class LinkSet:
+    """Several :class:`SitlLink`s served from one thread: connects (and reconnects) them,
+    calls their :meth:`~SitlLink.maintain` and reads whatever arrives."""
+
+    def __init__(self, links: Sequence[SitlLink]) -> None:
+        import selectors
+
+        self.links = list(links)
+        self._poller = selectors.DefaultSelector()
+        self._registered: dict[int, socket.socket] = {}
+
+    def service(self, wait_s: float) -> None:
+        """One round: connect what is due, maintain, wait up to ``wait_s`` and read."""
+        import selectors
+
+        now = time.monotonic()
+        for link in self.links:
+            if link.sock is None:
+                old = self._registered.pop(link.index, None)
+                if old is not None:
+                    with contextlib.suppress(KeyError, ValueError):
+                        self._poller.unregister(old)
+                if link.try_connect(now):
+                    assert link.sock is not None
+                    self._poller.register(link.sock, selectors.EVENT_READ, link)
+                    self._registered[link.index] = link.sock
+            link.maintain(now)
+        for key, _mask in self._poller.select(max(0.0, wait_s)):
+            key.data.read()
+
+    def close(self) -> None:
+        self._poller.close()
+        for link in self.links:
+            link.close()
+
+
+def _late(links: Sequence[SitlLink], up: Any) -> str:
+    return ", ".join(f"{lk.agent} (tcp:{lk.host}:{lk.port})" for lk in links if not up(lk))
+
+
+@dataclass
+class Truth:
+    """One ground-truth sample: ``t_mono_ns`` (when it was taken, our CLOCK_MONOTONIC),
+    ``pos_m`` and ``vel_mps`` ((3,) ENU in the scenario frame)."""
+
+    t_mono_ns: int
+    pos_m: Any
+    vel_mps: Any
+
+
+class TruthLink(SitlLink):
+    """SERIAL1 of one SITL instance: its true position as SIM_STATE, and the link latency.
+
+    SIM_STATE is asked for with MAV_CMD_SET_MESSAGE_INTERVAL at ``rate_hz`` (again each
+    second until it streams) and TIMESYNC is sent every second.
+
+    Time stamp of a sample: SIM_STATE carries no time, so a sample is taken to be
+    ``latency`` older than its arrival (CLOCK_MONOTONIC when this process read it), with
+    ``latency`` = median over the last 15 TIMESYNC round trips / 2 (on this machine's
+    loopback 3-9 ms round trips while four SITL ran; the round trip also holds the
+    SITL's time to answer, up to one 400 Hz loop, so this errs on the old side by at most
+    ~1 ms). Arrival times are read per ``recv``: messages batched in one TCP segment share
+    one arrival.
+    """
+
+    def __init__(self, *, index: int, agent: str, host: str, port: int,
+                 origin: tuple[float, float, float], rate_hz: float,
+                 source_system: int = 254) -> None:
+        super().__init__(index=index, agent=agent, host=host, port=port,
+                         source_system=source_system)
+        self.origin = origin
+        self.rate_hz = float(rate_hz)
+        self.truth: Truth | None = None
+        self.samples = 0
+        self.rtt_ns: list[int] = []
+        self._next_sync_mono = 0.0
+        self._last_request_mono = -math.inf
+
+    @property
+    def latency_ns(self) -> int:
+        if not self.rtt_ns:
+            return 0
+        ordered = sorted(self.rtt_ns)
+        return ordered[len(ordered) // 2] // 2
+
+    def maintain(self, now_mono: float) -> None:
+        """Ask for SIM_STATE until it streams; TIMESYNC every second."""
+        R = self._mavlink2
+        target = self.target
+        if target is None:
+            return
+        streaming = self.truth is not None and (
+            time.monotonic_ns() - self.truth.t_mono_ns) < 1e9
+        if not streaming and now_mono - self._last_request_mono >= 1.0:
+            self._last_request_mono = now_mono
+            self._send(lambda mav: mav.command_long_send(
+                target[0], target[1], R.MAV_CMD_SET_MESSAGE_INTERVAL, 0, SIM_STATE_ID,
+                1e6 / self.rate_hz, 0, 0, 0, 0, 0))
+        if now_mono >= self._next_sync_mono:
+            self._next_sync_mono = now_mono + _TIMESYNC_PERIOD_S
+            self._send(lambda mav: mav.timesync_send(0, time.monotonic_ns()))
+
+    def handle(self, msg: Any, arrival_ns: int) -> None:
         import numpy as np
 
         from bridges._mav import geodetic_to_enu
 
+        super().handle(msg, arrival_ns)
         kind = msg.get_type()
-        if kind == "HEARTBEAT":
-            if (self.target is None and msg.get_srcComponent() == 1
-                    and msg.autopilot != self._mavlink2.MAV_AUTOPILOT_INVALID):
-                self.target = (msg.get_srcSystem(), 1)
-        elif kind == "TIMESYNC":
+        if kind == "TIMESYNC":
             if msg.tc1 != 0 and 0 < msg.ts1 <= arrival_ns:
                 self.rtt_ns.append(arrival_ns - int(msg.ts1))
                 del self.rtt_ns[:-_RTT_WINDOW]
@@ -591,11 +669,9 @@ class TruthLink:
 
     def stats(self) -> dict[str, Any]:
         ordered = sorted(self.rtt_ns)
-        return {"agent": self.agent, "port": self.port, "truth_samples": self.samples,
+        return {**super().stats(), "truth_samples": self.samples,
                 "rtt_ms_median": ordered[len(ordered) // 2] / 1e6 if ordered else None,
-                "rtt_ms_max": ordered[-1] / 1e6 if ordered else None,
-                "received": self.counters.received, "malformed": self.counters.malformed,
-                "errors": self.errors[-3:]}
+                "rtt_ms_max": ordered[-1] / 1e6 if ordered else None}
 
 
 class SitlTags:
@@ -648,87 +724,178 @@ class SitlTags:
             self.sink(k, self._t0_epoch_ns + round(slot_s * 1e9), pos_m)
             self.published[k] += 1
 
-    def run(self, stop: Any, *, connect_timeout_s: float,
-            ready: Any = None) -> None:
-        """Serve until ``stop`` is set. SitlError if a link is not up within
-        ``connect_timeout_s`` (naming the UAV and its port)."""
-        import selectors
-
+    def run(self, stop: Any, *, connect_timeout_s: float, ready: Any = None) -> None:
+        """Serve until ``stop`` is set. SitlError if a link does not stream its truth
+        within ``connect_timeout_s`` (naming the UAV and its port)."""
         deadline = time.monotonic() + connect_timeout_s
         announced = False
-        poller = selectors.DefaultSelector()
-        registered: dict[int, socket.socket] = {}
+        links = LinkSet(self.links)
         try:
             while not stop.is_set():
-                now = time.monotonic()
-                for link in self.links:
-                    if link.sock is None:
-                        if link.index in registered:
-                            with contextlib.suppress(KeyError, ValueError):
-                                poller.unregister(registered.pop(link.index))
-                        if link.try_connect(now):
-                            assert link.sock is not None
-                            poller.register(link.sock, selectors.EVENT_READ, link)
-                            registered[link.index] = link.sock
-                    link.maintain(now)
                 if not announced:
                     if all(link.truth is not None for link in self.links):
                         announced = True
                         if ready is not None:
                             ready()
-                    elif now > deadline:
-                        late = [f"{lk.agent} (tcp:{lk.host}:{lk.port})" for lk in self.links
-                                if lk.truth is None]
+                    elif time.monotonic() > deadline:
+                        late = _late(self.links, lambda lk: lk.truth is not None)
                         raise SitlError(f"no SIM_STATE within {connect_timeout_s:g} s from "
-                                        f"{', '.join(late)}")
+                                        f"{late}")
                 self.publish_due()
-                wait_s = min(0.05, max(0.0, self._t0_mono_ns / 1e9
-                                       + self.tags.next_slot_s() - time.monotonic_ns() / 1e9))
-                for key, _mask in poller.select(wait_s):
-                    key.data.read()
+                next_slot_mono_s = self._t0_mono_ns / 1e9 + self.tags.next_slot_s()
+                links.service(min(0.05, next_slot_mono_s - time.monotonic_ns() / 1e9))
         finally:
-            poller.close()
-            for link in self.links:
-                link.close()
+            links.close()
 
     def stats(self) -> dict[str, Any]:
         return {"published": self.published, "missing": self.missing, "stale": self.stale,
                 "links": [link.stats() for link in self.links]}
 
 
-def tags_main(argv: Sequence[str] | None = None) -> int:
-    """``swarm sitl-tags``: UWB tags of SITL copters until SIGINT/SIGTERM (exit 1 when a
-    link does not come up, 2 on bad arguments)."""
-    import argparse
-    import json
-    import signal
-    import sys
-    import threading
+# ---------------------------------------------------------------- the gusts
+#: How often ``swarm sitl-wind`` sets each SITL's wind, s, and the SIM_WIND_TC the
+#: per-instance file gives SITL to smooth those steps with (SITL low-passes its mean wind
+#: toward SIM_WIND_SPD/DIR with that time constant).
+GUST_PERIOD_S: Final[float] = 0.2
+GUST_TC_S: Final[float] = 0.2
 
-    p = argparse.ArgumentParser(
-        prog="swarm sitl-tags",
-        description="Simulated UWB tags (the scenario's [noise] and TDMA slots) of ArduCopter "
-        "SITL copters, from each SITL's ground truth (SIM_STATE on its SERIAL1 port).")
+
+def wind_from_deg(east_mps: float, north_mps: float, *,
+                  near_deg: float | None = None) -> float:
+    """Bearing a wind blowing toward (east, north) comes FROM, degrees true:
+    ``atan2(-east, -north)``; in [0, 360), or (``near_deg`` given) the equivalent angle
+    within 180° of ``near_deg``, so that SITL's filter, which low-passes the number,
+    turns the wind the short way instead of sweeping through every bearing at a 0/360
+    crossing."""
+    deg = math.degrees(math.atan2(-float(east_mps), -float(north_mps))) % 360.0
+    if near_deg is None:
+        return deg
+    return near_deg + ((deg - near_deg + 180.0) % 360.0 - 180.0)
+
+
+class WindLink(SitlLink):
+    """SERIAL2 of one SITL instance: its wind set with PARAM_SET (SIM_WIND_SPD, SIM_WIND_DIR)."""
+
+    def __init__(self, *, index: int, agent: str, host: str, port: int,
+                 source_system: int = 253) -> None:
+        super().__init__(index=index, agent=agent, host=host, port=port,
+                         source_system=source_system)
+        self.dir_deg: float | None = None
+        self.sent = 0
+
+    def set_wind(self, east_mps: float, north_mps: float) -> None:
+        """Set the wind blowing toward (east, north), m/s (no-op until connected)."""
+        target = self.target
+        if target is None:
+            return
+        speed = math.hypot(east_mps, north_mps)
+        if speed > 1e-6:  # a calm has no direction: keep the last one
+            self.dir_deg = wind_from_deg(east_mps, north_mps, near_deg=self.dir_deg)
+        R = self._mavlink2
+        real32 = R.MAV_PARAM_TYPE_REAL32
+        direction = 0.0 if self.dir_deg is None else self.dir_deg
+        self._send(lambda mav: (
+            mav.param_set_send(target[0], target[1], b"SIM_WIND_DIR", direction, real32),
+            mav.param_set_send(target[0], target[1], b"SIM_WIND_SPD", speed, real32)))
+        self.sent += 1
+
+    def stats(self) -> dict[str, Any]:
+        return {**super().stats(), "updates": self.sent}
+
+
+class SitlWind:
+    """Each SITL's wind from :class:`swarm.sim.WindModel` (``swarm sitl-wind``).
+
+    The same wind model and fields as ``swarm vehicles`` and the batch simulator: UAV k's
+    wind w_k(t) = mean + √f·shared OU + √(1−f)·own OU, clipped at ``gust_max_mps``
+    (:meth:`swarm.sim.WindModel.wind_mps`), but unscaled by ``rejection``: SITL blows
+    it at the airframe and ArduCopter's loop does the rejecting. Every
+    :data:`GUST_PERIOD_S` each instance gets SIM_WIND_SPD = ‖w_k‖ and SIM_WIND_DIR = the
+    bearing w_k comes from; SITL smooths the steps with SIM_WIND_TC = :data:`GUST_TC_S`
+    (written in its parameter file, with SIM_WIND_TURB 0: SITL's own turbulence is off,
+    the gusts are these).
+    """
+
+    def __init__(self, scenario: Any, links: Sequence[WindLink], *,
+                 seed: int | None = None) -> None:
+        import numpy as np
+
+        from swarm.sim import WindModel
+
+        if len(links) != len(scenario.agents):
+            raise SitlError(f"{len(scenario.agents)} UAVs but {len(links)} SITL links")
+        self.links = list(links)
+        self.model = WindModel(scenario.wind, np.random.default_rng(
+            scenario.seed if seed is None else seed))
+        self.speed_range_mps = [math.inf, 0.0]
+
+    def run(self, stop: Any, *, connect_timeout_s: float, ready: Any = None) -> None:
+        """Serve until ``stop`` is set. SitlError if a link is not up within
+        ``connect_timeout_s`` (naming the UAV and its port)."""
+        deadline = time.monotonic() + connect_timeout_s
+        announced = False
+        t0 = time.monotonic()
+        next_set = t0
+        links = LinkSet(self.links)
+        try:
+            while not stop.is_set():
+                now = time.monotonic()
+                if not announced:
+                    if all(link.target is not None for link in self.links):
+                        announced = True
+                        if ready is not None:
+                            ready()
+                    elif now > deadline:
+                        late = _late(self.links, lambda lk: lk.target is not None)
+                        raise SitlError(f"no HEARTBEAT within {connect_timeout_s:g} s from "
+                                        f"{late}")
+                if now >= next_set:
+                    next_set = max(next_set + GUST_PERIOD_S, now)
+                    wind = self.model.wind_mps(now - t0, len(self.links))
+                    for link, (east, north) in zip(self.links, wind, strict=True):
+                        link.set_wind(float(east), float(north))
+                        speed = math.hypot(east, north)
+                        self.speed_range_mps = [min(self.speed_range_mps[0], speed),
+                                                max(self.speed_range_mps[1], speed)]
+                links.service(min(0.05, next_set - time.monotonic()))
+        finally:
+            links.close()
+
+    def stats(self) -> dict[str, Any]:
+        low, high = self.speed_range_mps
+        return {"speed_mps_min": None if math.isinf(low) else round(low, 3),
+                "speed_mps_max": round(high, 3), "links": [lk.stats() for lk in self.links]}
+
+
+# ---------------------------------------------------------------- the two commands
+def _links_cli(prog: str, description: str, argv: Sequence[str] | None, *,
+               bus: bool) -> Any:
+    """Parse the arguments ``swarm sitl-tags`` and ``swarm sitl-wind`` share (the zenoh
+    options only with ``bus``).
+
+    Returns (namespace, scenario, instances, bus options or None), or None after printing
+    what is wrong with the arguments (the command then exits 2)."""
+    import argparse
+
+    p = argparse.ArgumentParser(prog=prog, description=description)
     p.add_argument("--scenario", default="paper", help="scenario name or TOML path")
     p.add_argument("--instances", required=True, metavar="N,N,...",
                    help="SITL instance number of each UAV, in scenario order")
     p.add_argument("--host", default="127.0.0.1", help="the SITLs' host (default %(default)s)")
     p.add_argument("--connect-timeout", type=float, default=120.0,
-                   help="bound for every link to stream ground truth, s (default %(default)s)")
-    p.add_argument("--seed", type=int, default=None, help="noise seed (default: scenario)")
+                   help="bound for every link to come up, s (default %(default)s)")
+    p.add_argument("--seed", type=int, default=None, help="random seed (default: scenario)")
     p.add_argument("-v", "--verbose", action="store_true")
-    from swarm.bus import add_bus_arguments
+    if bus:
+        from swarm.bus import add_bus_arguments
 
-    add_bus_arguments(p)
+        add_bus_arguments(p)
     args = p.parse_args(argv)
     from swarm.cli import setup_logging
+    from swarm.config import load_scenario
 
     setup_logging(args.verbose)
-    from swarm.bus import Bus, BusError, options_from_args
-    from swarm.config import ConfigError, load_scenario
-
-    prog = "swarm sitl-tags"
-    try:
+    try:  # ConfigError and SitlError are ValueErrors
         scenario = load_scenario(args.scenario)
         try:
             instances = [int(w) for w in args.instances.split(",")]
@@ -739,14 +906,30 @@ def tags_main(argv: Sequence[str] | None = None) -> int:
                             f"{len(scenario.agents)} UAVs")
         if not (args.connect_timeout > 0):
             raise SitlError(f"--connect-timeout must be > 0, got {args.connect_timeout}")
-        opts = options_from_args(args)
-    except (ConfigError, ValueError) as err:
+        if not bus:
+            return args, scenario, instances, None
+        from swarm.bus import options_from_args
+
+        return args, scenario, instances, options_from_args(args)
+    except ValueError as err:
+        import sys
+
         print(f"{prog}: {err}", file=sys.stderr)
-        return 2
-    origin = (scenario.origin.lat_deg, scenario.origin.lon_deg, scenario.origin.alt_m)
-    links = [TruthLink(index=k, agent=a.id, host=args.host, port=serial_port(n, 1),
-                       origin=origin, rate_hz=scenario.noise.rate_hz)
-             for k, (a, n) in enumerate(zip(scenario.agents, instances, strict=True))]
+        return None
+
+
+def _serve(prog: str, *, opts: Any, make: Any, ready_text: str, timeout_s: float,
+           key: str) -> int:
+    """Open the bus (none when ``opts`` is None), build the server with ``make(bus)``,
+    run it until SIGINT/SIGTERM and print its stats as one JSON line (under ``key``).
+    Exit 1 when a link does not come up or the bus cannot open."""
+    import json
+    import signal
+    import sys
+    import threading
+
+    from swarm.bus import Bus, BusError
+
     stop = threading.Event()
 
     def _on_signal(signum: int, frame: Any) -> None:
@@ -755,26 +938,65 @@ def tags_main(argv: Sequence[str] | None = None) -> int:
     signal.signal(signal.SIGINT, _on_signal)
     signal.signal(signal.SIGTERM, _on_signal)
     try:
-        bus = Bus.open(opts)
+        bus = Bus.open(opts) if opts is not None else None
     except BusError as err:
         print(f"{prog}: {err}", file=sys.stderr)
         return 1
     try:
-        from bridges.vehicle import UwbPublisher
-
-        tags = SitlTags(scenario, links, UwbPublisher(bus, scenario), seed=args.seed)
-
-        def _ready() -> None:
-            print(f"ready sitl-tags {','.join(str(n) for n in instances)} "
-                  f"rate {scenario.noise.rate_hz:g} Hz", flush=True)
-
+        server = make(bus)
         try:
-            tags.run(stop, connect_timeout_s=args.connect_timeout, ready=_ready)
+            server.run(stop, connect_timeout_s=timeout_s,
+                       ready=lambda: print(ready_text, flush=True))
         except SitlError as err:
             print(f"{prog}: {err}", file=sys.stderr)
             return 1
         finally:
-            print(json.dumps({"sitl_tags": tags.stats()}), flush=True)
+            print(json.dumps({key: server.stats()}), flush=True)
     finally:
-        bus.close()
+        if bus is not None:
+            bus.close()
     return 0
+
+
+def tags_main(argv: Sequence[str] | None = None) -> int:
+    """``swarm sitl-tags``: UWB tags of SITL copters until SIGINT/SIGTERM (exit 1 when a
+    link does not come up, 2 on bad arguments)."""
+    prog = "swarm sitl-tags"
+    parsed = _links_cli(
+        prog, "Simulated UWB tags (the scenario's [noise] and TDMA slots) of ArduCopter "
+        "SITL copters, from each SITL's ground truth (SIM_STATE on its SERIAL1 port).",
+        argv, bus=True)
+    if parsed is None:
+        return 2
+    args, scenario, instances, opts = parsed
+    origin = (scenario.origin.lat_deg, scenario.origin.lon_deg, scenario.origin.alt_m)
+    links = [TruthLink(index=k, agent=a.id, host=args.host, port=serial_port(n, 1),
+                       origin=origin, rate_hz=scenario.noise.rate_hz)
+             for k, (a, n) in enumerate(zip(scenario.agents, instances, strict=True))]
+
+    def make(bus: Any) -> SitlTags:
+        from bridges.vehicle import UwbPublisher
+
+        return SitlTags(scenario, links, UwbPublisher(bus, scenario), seed=args.seed)
+
+    return _serve(prog, opts=opts, make=make, ready_text=f"ready sitl-tags {args.instances} "
+                  f"rate {scenario.noise.rate_hz:g} Hz", timeout_s=args.connect_timeout,
+                  key="sitl_tags")
+
+
+def wind_main(argv: Sequence[str] | None = None) -> int:
+    """``swarm sitl-wind``: the scenario's gusts on SITL copters until SIGINT/SIGTERM
+    (exit 1 when a link does not come up, 2 on bad arguments)."""
+    prog = "swarm sitl-wind"
+    parsed = _links_cli(
+        prog, "The scenario's [wind] (mean and gusts, the simulator's model) set on "
+        "ArduCopter SITL copters as SIM_WIND_SPD/DIR, through each SITL's SERIAL2 port.",
+        argv, bus=False)
+    if parsed is None:
+        return 2
+    args, scenario, instances, _opts = parsed
+    links = [WindLink(index=k, agent=a.id, host=args.host, port=serial_port(n, 2))
+             for k, (a, n) in enumerate(zip(scenario.agents, instances, strict=True))]
+    return _serve(prog, opts=None, make=lambda _bus: SitlWind(scenario, links, seed=args.seed),
+                  ready_text=f"ready sitl-wind {args.instances} every {GUST_PERIOD_S:g} s",
+                  timeout_s=args.connect_timeout, key="sitl_wind")

@@ -21,6 +21,7 @@ _COMMANDS: dict[str, tuple[str, str, str]] = {
     "vehicles": ("bridges.vehicle", "main", "simulated MAVLink vehicles (and their UWB tags)"),
     "sitl-tags": ("bridges.sitl", "tags_main",
                   "simulated UWB tags of ArduCopter SITL copters, from SITL's ground truth"),
+    "sitl-wind": ("bridges.sitl", "wind_main", "the scenario's gusts set on ArduCopter SITL"),
     "record": ("logs.recorder", "main", "record the swarm's traffic to MCAP"),
     "replay": ("logs.replay", "main", "replay an MCAP recording onto zenoh, or --verify it"),
     "report": ("logs.report", "main", "figures and a verdict from an MCAP recording"),

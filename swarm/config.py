@@ -158,7 +158,7 @@ class WindConfig:
     The vehicle sees ``rejection × wind``: with gusts up to 4.5 m/s and rejection 0.11
     about 0.5 m/s peak remains. ``mean_mps`` is the mean wind (ENU, the direction it
     blows to); ``gust_max_mps`` the peak speed, mean included (so >= |mean_mps|; the
-    gusts' σ per axis is gust_max/3, their correlation time ``correlation_s``). On
+    gusts' σ per axis is (gust_max − |mean|)/3, their correlation time ``correlation_s``). On
     ArduCopter SITL the same fields become SIM_WIND_SPD/DIR/TURB, unscaled by
     ``rejection`` (the firmware's own loop rejects the wind there; mapping and what it
     does not reproduce in ``bridges/sitl.py``). ``shared_fraction`` of the gust is

@@ -119,8 +119,9 @@ class WindModel:
     """Gusty wind as the velocity disturbance the vehicles' loops leave, (n, 2) m/s ENU.
 
     w_i(t) = mean + g_i(t), g_i = √f (shared OU) + √(1−f) (own OU), each a 2-D
-    Ornstein–Uhlenbeck process with correlation time T and stationary σ = peak/3 per
-    axis; ‖w_i‖ is clipped at ``gust_max_mps`` (the peak, mean included); the result is
+    Ornstein–Uhlenbeck process with correlation time T and stationary
+    σ = (peak − ‖mean‖)/3 per axis (the gusts' reach above the mean; peak/3 with no
+    mean); ‖w_i‖ is clipped at ``gust_max_mps`` (the peak, mean included); the result is
     multiplied by ``rejection``. With gust_max 4.5 m/s and rejection 0.11 the vehicle
     sees at most ≈0.5 m/s. ``disturbance_mps`` must be called with non-decreasing t_s
     and a fixed n (the OU state advances by the exact discretisation). f =
@@ -151,10 +152,18 @@ class WindModel:
         return self.gust_max_mps == 0.0 or self.rejection == 0.0
 
     def disturbance_mps(self, t_s: float, n: int) -> np.ndarray:
-        """Residual wind velocity (n, 2) m/s at t_s for n vehicles."""
+        """Residual wind velocity (n, 2) m/s at t_s for n vehicles: ``rejection × w_i``."""
         if self.off:
             return np.zeros((n, 2))
-        sigma = self.gust_max_mps / 3.0
+        return self.rejection * self.wind_mps(t_s, n)
+
+    def wind_mps(self, t_s: float, n: int) -> np.ndarray:
+        """The wind itself, w_i(t) (n, 2) m/s ENU (mean + gusts, clipped at gust_max), before
+        any loop's rejection: what ArduCopter SITL is given to fly in (``swarm
+        sitl-wind``). Zeros when ``gust_max_mps`` is 0 (the config then has no mean)."""
+        if self.gust_max_mps == 0.0:
+            return np.zeros((n, 2))
+        sigma = max(0.0, self.gust_max_mps - float(np.hypot(*self.mean_mps))) / 3.0
         if self._own is None or self._t_s is None:
             self._shared = self._rng.normal(scale=sigma, size=(1, 2))
             self._own = self._rng.normal(scale=sigma, size=(n, 2))
@@ -181,7 +190,7 @@ class WindModel:
         over = mag > self.gust_max_mps
         if np.any(over):
             w[over] *= (self.gust_max_mps / mag[over])[:, None]
-        return self.rejection * w
+        return w
 
 
 # ---------------------------------------------------------------------- UWB

@@ -65,14 +65,65 @@ def test_home_heading_out_of_range_is_refused(heading: float) -> None:
 def test_wind_mapping_of_the_scenarios() -> None:
     calm = sitl.wind_params(load_scenario("paper").wind)
     assert calm == {"SIM_WIND_SPD": 0.0, "SIM_WIND_DIR": 0.0, "SIM_WIND_TURB": 0.0,
-                    "SIM_WIND_TC": sitl.WIND_TC_S, "SIM_WIND_T": 1.0}
-    out = sitl.wind_params(load_scenario("paper-outdoor").wind)
+                    "SIM_WIND_TC": sitl.GUST_TC_S, "SIM_WIND_T": 1.0}
+    assert not sitl.has_gusts(load_scenario("paper").wind)
+    outdoor = load_scenario("paper-outdoor").wind
+    out = sitl.wind_params(outdoor)
     assert out["SIM_WIND_SPD"] == pytest.approx(4.47)  # 10 mph
     assert out["SIM_WIND_DIR"] == pytest.approx(270.0)  # blowing east: from the west
-    assert out["SIM_WIND_TURB"] == pytest.approx(math.sqrt(2) * 6.7 / 3, abs=1e-4)
+    assert out["SIM_WIND_TURB"] == 0.0  # the gusts are the simulator's, from sitl-wind
     assert out["SIM_WIND_T"] == 1.0  # full speed at 5 m, not the sqrt profile's 29 %
-    noisy = sitl.wind_params(load_scenario("paper-noisy").wind)
-    assert (noisy["SIM_WIND_SPD"], noisy["SIM_WIND_TURB"]) == (0.0, pytest.approx(2.1213, abs=1e-4))
+    assert sitl.has_gusts(outdoor) and sitl.has_gusts(load_scenario("paper-noisy").wind)
+
+
+def test_sitl_wind_is_the_simulators_wind_unscaled() -> None:
+    from swarm.sim import WindModel
+
+    outdoor = load_scenario("paper-outdoor").wind
+    a = WindModel(outdoor, np.random.default_rng(5))
+    b = WindModel(outdoor, np.random.default_rng(5))
+    speeds = []
+    for k in range(1, 200):
+        w = a.wind_mps(0.2 * k, 4)
+        assert b.disturbance_mps(0.2 * k, 4) == pytest.approx(outdoor.rejection * w)
+        speeds += list(np.hypot(w[:, 0], w[:, 1]))
+    assert max(speeds) <= outdoor.gust_max_mps + 1e-9
+    assert 3.0 < float(np.mean(speeds)) < outdoor.gust_max_mps  # around the 4.47 m/s mean
+
+
+def test_wind_bearing_is_unwrapped_near_the_last_one() -> None:
+    assert sitl.wind_from_deg(0.0, -1.0) == pytest.approx(0.0)  # blowing south: from north
+    # from 359 deg, then from 1 deg: 361, not a sweep back through 180
+    # (blowing south and a little west comes from 1 deg, a little east from 359 deg)
+    assert sitl.wind_from_deg(-0.01745, -1.0) == pytest.approx(1.0, abs=0.01)
+    assert sitl.wind_from_deg(-0.01745, -1.0, near_deg=359.0) == pytest.approx(361.0, abs=0.01)
+    assert sitl.wind_from_deg(0.01745, -1.0, near_deg=1.0) == pytest.approx(-1.0, abs=0.01)
+    assert sitl.wind_from_deg(1.0, 0.0, near_deg=-90.0) == pytest.approx(-90.0)
+
+
+def test_wind_link_sends_param_sets() -> None:
+    from bridges._mav import mavlink2
+
+    link = sitl.WindLink(index=0, agent="uav1", host="127.0.0.1", port=5763)
+    ours, theirs = socket.socketpair()
+    try:
+        link.sock = ours
+        link.mav = mavlink2.MAVLink(sitl._SockWriter(ours), 253, 190)
+        link.set_wind(4.0, 0.0)  # no target yet: nothing sent
+        link.target = (3, 1)
+        link.set_wind(4.0, 0.0)
+        link.set_wind(0.0, 0.0)  # calm: the direction stays
+        theirs.settimeout(1.0)
+        data = b""
+        while data.count(b"SIM_WIND") < 4:  # bounded by the socket's 1 s timeout
+            data += theirs.recv(4096)
+        msgs = mavlink2.MAVLink(None, 3, 1).parse_buffer(data)
+        got = [(m.param_id, round(m.param_value, 3), m.target_system) for m in msgs]
+        assert got == [("SIM_WIND_DIR", 270.0, 3), ("SIM_WIND_SPD", 4.0, 3),
+                       ("SIM_WIND_DIR", 270.0, 3), ("SIM_WIND_SPD", 0.0, 3)]
+    finally:
+        theirs.close()
+        link.close()
 
 
 @pytest.mark.parametrize(("mean", "from_deg"), [((0.0, -3.0), 0.0), ((-2.0, 0.0), 90.0),
@@ -213,6 +264,19 @@ def test_launch_plan_with_sitl(tmp_path: Path) -> None:
             assert launch.position_source == source
         finally:
             launch.sitl_lease.release()
+    # a scenario with gusts also gets swarm sitl-wind (paper has none)
+    launch = Launch(UpConfig(scenario="paper-outdoor", out_dir=tmp_path / "outdoor",
+                             autopilot="arducopter-sitl", sitl_binary=binary),
+                    out=io.StringIO())
+    try:
+        launch.plan("tcp/127.0.0.1:7447")
+        vehicles = [p.child for p in launch.procs if p.group == "vehicles"]
+        assert [c.name for c in vehicles] == ["sitl-wind"]
+        assert vehicles[0].argv[vehicles[0].argv.index("--instances") + 1] == ",".join(
+            str(n) for n in launch.sitl_lease.instances)
+        assert launch.position_source == "mavlink"  # GPS/EKF by default on SITL
+    finally:
+        launch.sitl_lease.release()
 
 
 # ---------------------------------------------------------------- argument errors

@@ -1,5 +1,5 @@
-"""Opt-in: ``swarm sitl-tags`` and the per-instance wind parameters on four real ArduCopter
-SITL instances (skipped unless SWARM_SITL_ARDUCOPTER names the binary).
+"""Opt-in: ``swarm sitl-tags``, ``swarm sitl-wind`` and the per-instance wind parameters on
+four real ArduCopter SITL instances (skipped unless SWARM_SITL_ARDUCOPTER names the binary).
 
 No flight: SITL streams its ground truth (SIM_STATE) and answers parameter reads from
 boot, so this needs no EKF (~20 s in all). The test holds each instance's SERIAL0 as the
@@ -103,6 +103,24 @@ def test_tags_from_ground_truth_and_wind_parameters(tmp_path: Path, zenoh_endpoi
             time.sleep(3.0)  # collect 3 s of samples (the test's measurement window)
             tags.signal_group(signal.SIGINT)
             assert tags.proc is not None and tags.proc.wait(10) == 0
+            # the gusts: sitl-wind on SERIAL2 sets each instance's SIM_WIND_SPD/DIR
+            wind = Child("sitl-wind", swarm_argv(
+                "sitl-wind", "--scenario", "paper-outdoor", "--instances",
+                ",".join(str(s.instance) for s in specs)), tmp_path / "sitl-wind.log")
+            children.append(wind.start())
+            wind.wait_line(lambda line: line.startswith("ready sitl-wind"), 30.0)
+            time.sleep(1.0)
+            gusts = []
+            for spec, link in zip(specs, links, strict=True):
+                speed = link.param(spec.sysid, "SIM_WIND_SPD")
+                bearing = link.param(spec.sysid, "SIM_WIND_DIR") % 360.0
+                assert 0.0 <= speed <= sc.wind.gust_max_mps + 1e-3
+                assert abs(bearing - 270.0) < 90.0  # around the mean: from the west
+                gusts.append(speed)
+            assert len(set(gusts)) == len(gusts)  # each UAV its own (10 % local) gust
+            assert all(abs(g - 4.47) > 1e-3 for g in gusts)  # not the static mean
+            wind.signal_group(signal.SIGINT)
+            assert wind.proc is not None and wind.proc.wait(10) == 0
         finally:
             for link in links:
                 link.close()
