@@ -703,6 +703,8 @@ class SitlTags:
         self.stale = [0] * len(links)
         self.missing = [0] * len(links)
         self.published = [0] * len(links)
+        # how old each published sample's truth was at its slot (the extrapolation), s
+        self.ages_s: list[float] = []
         self._t0_mono_ns = time.monotonic_ns()
         self._t0_epoch_ns = time.time_ns()
 
@@ -723,6 +725,8 @@ class SitlTags:
             pos_m = truth.pos_m + truth.vel_mps * age_s + offset_m
             self.sink(k, self._t0_epoch_ns + round(slot_s * 1e9), pos_m)
             self.published[k] += 1
+            if len(self.ages_s) < 1_000_000:
+                self.ages_s.append(age_s)
 
     def run(self, stop: Any, *, connect_timeout_s: float, ready: Any = None) -> None:
         """Serve until ``stop`` is set. SitlError if a link does not stream its truth
@@ -748,7 +752,13 @@ class SitlTags:
             links.close()
 
     def stats(self) -> dict[str, Any]:
+        ages = sorted(self.ages_s)
+
+        def pick(q: float) -> float | None:
+            return round(1e3 * ages[min(len(ages) - 1, int(q * len(ages)))], 2) if ages else None
+
         return {"published": self.published, "missing": self.missing, "stale": self.stale,
+                "truth_age_ms": {"p50": pick(0.5), "p95": pick(0.95), "max": pick(1.0)},
                 "links": [link.stats() for link in self.links]}
 
 
