@@ -5,7 +5,8 @@ Processes (each in its own process group, its log in ``<out>/logs/<name>.log``):
 - the simulated vehicles (``swarm vehicles``, one process; skipped with ``--mavlink``),
   or with ``--autopilot arducopter-sitl`` one ArduCopter SITL per UAV (the real firmware,
   ``bridges/sitl.py``: its own instance number, home at the UAV's start, directory
-  ``<out>/sitl/<agent>/``, the scenario's mean wind as SIM_WIND_* parameters), its gusts
+  ``<out>/sitl/<agent>/`` for its eeprom.bin and dataflash logs (its console in
+  ``<out>/logs/sitl-<agent>.log``), the scenario's mean wind as SIM_WIND_* parameters), its gusts
   (``swarm sitl-wind``, one process, when the scenario has any) and, with
   ``--position-source uwb``, their simulated UWB tags (``swarm sitl-tags``, one process),
 - one MAVLink bridge per UAV (``swarm bridge mavlink --arm --takeoff ALT``),
@@ -415,7 +416,8 @@ class Launch:
                       token=_bridge_key(self.swarm, agent))
 
     def _plan_sitl(self, endpoint: str) -> dict[str, str]:
-        """One ArduCopter SITL per UAV (and the tags with UWB positions); the bridges' URLs.
+        """One ArduCopter SITL per UAV, the gusts' driver if the scenario has gusts, the
+        tags with UWB positions; returns the bridges' URLs.
 
         The instance numbers are leased (``bridges.sitl.lease_instances``) until
         :meth:`_stop_everything` gives them back."""
@@ -431,18 +433,14 @@ class Launch:
             spec.write_parm()
             self._add(f"sitl-{spec.agent}", "sitl", spec.argv(), ready=sitl.ready_line,
                       cwd=spec.workdir)
+        instances = ["--scenario", self.cfg.scenario, "--instances",
+                     ",".join(str(s.instance) for s in self.sitl_specs)]
         if sitl.has_gusts(self.scenario.wind):
-            self._add("sitl-wind", "vehicles",
-                      swarm_argv("sitl-wind", "--scenario", self.cfg.scenario,
-                                 "--instances", ",".join(str(s.instance)
-                                                         for s in self.sitl_specs)),
+            self._add("sitl-wind", "vehicles", swarm_argv("sitl-wind", *instances),
                       token=None, ready=_ready_word)
         if self.position_source == "uwb":
             self._add("sitl-tags", "vehicles",
-                      swarm_argv("sitl-tags", "--scenario", self.cfg.scenario,
-                                 "--instances", ",".join(str(s.instance)
-                                                         for s in self.sitl_specs),
-                                 *self._bus_args(endpoint, "sim")),
+                      swarm_argv("sitl-tags", *instances, *self._bus_args(endpoint, "sim")),
                       token=None, ready=_ready_word)
         return {spec.agent: spec.bridge_url for spec in self.sitl_specs}
 
