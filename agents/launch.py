@@ -728,7 +728,8 @@ class Launch:
             self._raise_on_signal = False
             self.flying = False
             try:
-                if self.ctl is not None and any(p.group == "bridge" for p in self.procs):
+                # only bridges that were started can have a vehicle in the air
+                if self.ctl is not None and self._started("bridge"):
                     with contextlib.suppress(Exception):
                         self.send("land")
                         t_land = time.monotonic()
@@ -741,7 +742,7 @@ class Launch:
         if self.interrupted.is_set():
             self.say("interrupted: landed and stopped")
         try:
-            if self.cfg.record and not self.mcap_path.is_file():
+            if self.cfg.record and self._started("recorder") and not self.mcap_path.is_file():
                 raise LaunchError(f"the recorder left no MCAP at {self.mcap_path}")
             if self.stats.started_mono_s is not None or self.mcap_path.is_file():
                 verdict = self.report()
@@ -755,6 +756,10 @@ class Launch:
             code = 1
         self._print_result(verdict, code)
         return code
+
+    def _started(self, group: str) -> bool:
+        """Whether any process of ``group`` was started (a start-up can fail before)."""
+        return any(p.group == group and p.child.proc is not None for p in self.procs)
 
     def _backend_text(self) -> str:
         if self.sitl:
