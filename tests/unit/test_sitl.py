@@ -76,6 +76,14 @@ def test_wind_mapping_of_the_scenarios() -> None:
     assert sitl.has_gusts(outdoor) and sitl.has_gusts(load_scenario("paper-noisy").wind)
 
 
+def test_paper_outdoor_is_the_paper_formation_and_law_in_wind() -> None:
+    paper, outdoor = load_scenario("paper"), load_scenario("paper-outdoor")
+    for part in ("agents", "edges", "fov", "collision", "limits", "reference", "vehicle",
+                 "safety", "swarm", "altitude_m", "duration_s", "origin"):
+        assert getattr(outdoor, part) == getattr(paper, part), part
+    assert outdoor.wind.mean_mps == (4.47, 0.0) and outdoor.noise.sigma_m == 0.1
+
+
 def test_sitl_wind_is_the_simulators_wind_unscaled() -> None:
     from swarm.sim import WindModel
 
