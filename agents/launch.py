@@ -5,7 +5,9 @@ Processes (each in its own process group, its log in ``<out>/logs/<name>.log``):
 - the simulated vehicles (``swarm vehicles``, one process; skipped with ``--mavlink``),
   or with ``--autopilot arducopter-sitl`` one ArduCopter SITL per UAV (the real firmware,
   ``bridges/sitl.py``: its own instance number, home at the UAV's start, directory
-  ``<out>/sitl/<agent>/``, the scenario's wind as SIM_WIND_* parameters) and, with
+  ``<out>/sitl/<agent>/`` for its eeprom.bin and dataflash logs (its console in
+  ``<out>/logs/sitl-<agent>.log``), the scenario's mean wind as SIM_WIND_* parameters), its gusts
+  (``swarm sitl-wind``, one process, when the scenario has any) and, with
   ``--position-source uwb``, their simulated UWB tags (``swarm sitl-tags``, one process),
 - one MAVLink bridge per UAV (``swarm bridge mavlink --arm --takeoff ALT``),
 - one agent per UAV (``swarm agent``),
@@ -421,7 +423,8 @@ class Launch:
                       token=_bridge_key(self.swarm, agent))
 
     def _plan_sitl(self, endpoint: str) -> dict[str, str]:
-        """One ArduCopter SITL per UAV (and the tags with UWB positions); the bridges' URLs.
+        """One ArduCopter SITL per UAV, the gusts' driver if the scenario has gusts, the
+        tags with UWB positions; returns the bridges' URLs.
 
         The instance numbers are leased (``bridges.sitl.lease_instances``) until
         :meth:`_stop_everything` gives them back."""
@@ -437,12 +440,14 @@ class Launch:
             spec.write_parm()
             self._add(f"sitl-{spec.agent}", "sitl", spec.argv(), ready=sitl.ready_line,
                       cwd=spec.workdir)
+        instances = ["--scenario", self.cfg.scenario, "--instances",
+                     ",".join(str(s.instance) for s in self.sitl_specs)]
+        if sitl.has_gusts(self.scenario.wind):
+            self._add("sitl-wind", "vehicles", swarm_argv("sitl-wind", *instances),
+                      token=None, ready=_ready_word)
         if self.position_source == "uwb":
             self._add("sitl-tags", "vehicles",
-                      swarm_argv("sitl-tags", "--scenario", self.cfg.scenario,
-                                 "--instances", ",".join(str(s.instance)
-                                                         for s in self.sitl_specs),
-                                 *self._bus_args(endpoint, "sim")),
+                      swarm_argv("sitl-tags", *instances, *self._bus_args(endpoint, "sim")),
                       token=None, ready=_ready_word)
         return {spec.agent: spec.bridge_url for spec in self.sitl_specs}
 
@@ -790,7 +795,8 @@ class Launch:
             self._raise_on_signal = False
             self.flying = False
             try:
-                if self.ctl is not None and any(p.group == "bridge" for p in self.procs):
+                # only bridges that were started can have a vehicle in the air
+                if self.ctl is not None and self._started("bridge"):
                     with contextlib.suppress(Exception):
                         self.send("land")
                         t_land = time.monotonic()
@@ -803,7 +809,7 @@ class Launch:
         if self.interrupted.is_set():
             self.say("interrupted: landed and stopped")
         try:
-            if self.cfg.record and not self.mcap_path.is_file():
+            if self.cfg.record and self._started("recorder") and not self.mcap_path.is_file():
                 raise LaunchError(f"the recorder left no MCAP at {self.mcap_path}")
             if self.stats.started_mono_s is not None or self.mcap_path.is_file():
                 verdict = self.report()
@@ -817,6 +823,10 @@ class Launch:
             code = 1
         self._print_result(verdict, code)
         return code
+
+    def _started(self, group: str) -> bool:
+        """Whether any process of ``group`` was started (a start-up can fail before)."""
+        return any(p.group == group and p.child.proc is not None for p in self.procs)
 
     def _backend_text(self) -> str:
         if self.sitl:
