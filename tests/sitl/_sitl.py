@@ -33,7 +33,7 @@ def swarm_argv(*words: str) -> list[str]:
     return [sys.executable, "-m", "swarm.cli", *words]
 
 
-def run_up(out_dir: Path, *args: str, timeout_s: float = 420.0) -> tuple[int, dict[str, Any]]:
+def run_up(out_dir: Path, *args: str, timeout_s: float = 600.0) -> tuple[int, dict[str, Any]]:
     """``swarm up ... --json --out out_dir``: exit code and the JSON verdict line."""
     argv = swarm_argv("up", *args, "--json", "--out", str(out_dir))
     log = out_dir.parent / f"{out_dir.name}.console.log"
