@@ -78,9 +78,11 @@ def test_wind_mapping_of_the_scenarios() -> None:
 
 def test_paper_outdoor_is_the_paper_formation_and_law_in_wind() -> None:
     paper, outdoor = load_scenario("paper"), load_scenario("paper-outdoor")
-    for part in ("agents", "edges", "fov", "collision", "limits", "reference", "vehicle",
+    for part in ("agents", "edges", "collision", "limits", "reference", "vehicle",
                  "safety", "swarm", "altitude_m", "duration_s", "origin"):
         assert getattr(outdoor, part) == getattr(paper, part), part
+    # in gusts, paper-noisy's stiffer barrier (k_fov 15), otherwise paper's FOV law
+    assert outdoor.fov == load_scenario("paper-noisy").fov
     assert outdoor.wind.mean_mps == (4.47, 0.0) and outdoor.noise.sigma_m == 0.1
 
 
