@@ -130,6 +130,9 @@ class UpConfig:
     start_timeout_s: float | None = None
     takeoff_timeout_s: float | None = None
     land_timeout_s: float | None = None
+    foxglove: str | None = None  # [HOST:]PORT of a live Foxglove server (swarm foxglove serve)
+    allow_control: bool = False
+    foxglove_backlog: int = 1024
 
 
 # ------------------------------------------------------------------------------ helpers
@@ -346,6 +349,14 @@ class Launch:
                                  "--scenario", sc, *self._bus_args(endpoint, "ground")),
                       # its token is swarm/<s>/_recorder/alive, not the API's
                       # process_alive_key form: wait on its 'ready' line only
+                      token=None, ready=_ready_word)
+        if self.cfg.foxglove is not None:
+            self._add("foxglove", "foxglove",
+                      swarm_argv("foxglove", "serve", "--listen", self.cfg.foxglove,
+                                 "--swarm", self.swarm, "--scenario", sc,
+                                 "--foxglove-backlog", str(self.cfg.foxglove_backlog),
+                                 *(["--allow-control"] if self.cfg.allow_control else []),
+                                 *self._bus_args(endpoint, "ground")),
                       token=None, ready=_ready_word)
         urls = dict(self.cfg.mavlink)
         if not self.external:
@@ -700,7 +711,7 @@ class Launch:
     def _stop_everything(self) -> None:
         # Agents, bridges and vehicles first (together), then the recorder so it keeps
         # every last message, then the router; the launcher's session closes last.
-        order = (("agent", "bridge", "vehicles"), ("recorder",), ("router",))
+        order = (("agent", "bridge", "vehicles", "foxglove"), ("recorder",), ("router",))
         for groups in order:
             children = [p.child for p in self.procs if p.group in groups]
             # the recorder only drains and writes its summary, but on a loaded machine
@@ -801,6 +812,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="TLS with mutual authentication and access control (keys in <out>/keys)")
     p.add_argument("--json", action="store_true", help="print the verdict as JSON (last line)")
     p.add_argument("--start-timeout", type=float, default=None, help="bound for start-up, s")
+    from logs.foxglove_live import add_foxglove_arguments
+
+    add_foxglove_arguments(p, control=True)
     return p
 
 
@@ -817,11 +831,16 @@ def config_from_args(ns: argparse.Namespace) -> UpConfig:
     scenario = load_scenario(ns.scenario)
     mavlink = _parse_mavlink(ns.mavlink, scenario.ids)
     router = ns.router or (not ns.mesh and len(scenario.ids) >= ROUTER_MIN_UAVS)
+    from logs.foxglove_live import check_foxglove_arguments
+
+    check_foxglove_arguments(ns)
     return UpConfig(scenario=ns.scenario, duration_s=ns.duration, speed=ns.speed,
                     out_dir=Path(ns.out) if ns.out else None, record=not ns.no_record,
                     router=router, mesh=ns.mesh, mavlink=mavlink,
                     position_source=ns.position_source,
-                    secure=ns.secure, json=ns.json, start_timeout_s=ns.start_timeout)
+                    secure=ns.secure, json=ns.json, start_timeout_s=ns.start_timeout,
+                    foxglove=ns.foxglove, allow_control=ns.allow_control,
+                    foxglove_backlog=ns.foxglove_backlog)
 
 
 def run_up(cfg: UpConfig) -> int:

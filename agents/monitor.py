@@ -629,6 +629,9 @@ def _build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--near", type=float, default=0.5, help="near-boundary margin, m")
     parser.add_argument("--refresh", type=float, default=4.0, help="screen refreshes per second")
     parser.add_argument("--no-keys", action="store_true", help="read no keyboard input")
+    from logs.foxglove_live import add_foxglove_arguments
+
+    add_foxglove_arguments(parser, control=True)
     bus.add_bus_arguments(parser)
     return parser
 
@@ -726,14 +729,22 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error("--wait and --refresh must be positive")
     try:
         model = model_from_args(ns)
+        from logs import foxglove_live
+
+        endpoint = foxglove_live.check_foxglove_arguments(ns)
     except ValueError as err:
         parser.error(str(err))
     opts = busmod.options_from_args(ns)
     feed = _Feed()
     stop = threading.Event()
-    with busmod.Bus.open(opts) as bus:
+    with busmod.Bus.open(opts) as bus, contextlib.ExitStack() as served:
         bus.subscribe_raw(keys.swarm_glob(model.swarm), feed.on_sample)
         bus.subscribe_liveliness(_alive_glob(model.swarm), feed.on_alive)
+        footer = ""
+        if endpoint is not None:
+            footer = _serve_foxglove(ns, model.swarm, endpoint, bus, served)
+        if endpoint is not None and not ns.once and not sys.stdout.isatty():
+            return _run_headless(model, feed, stop)
         if ns.once:
             deadline = time.monotonic() + ns.wait
             while time.monotonic() < deadline:
@@ -750,7 +761,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         token = bus.liveliness_token(token_key) if token_key else None
         ctl = bus.publisher(keys.ctl_key(model.swarm), reliable=True)
         try:
-            _run_live(ns, model, feed, ctl, stop)
+            _run_live(ns, model, feed, ctl, stop, footer=footer)
         except KeyboardInterrupt:
             pass
         finally:
@@ -764,15 +775,49 @@ def _process_alive_key(swarm: str) -> str | None:
     return keys.process_alive_key(swarm, "_ground", "monitor")
 
 
+def _serve_foxglove(ns: argparse.Namespace, swarm: str, endpoint: tuple[str, int], bus: Any,
+                    served: contextlib.ExitStack) -> str:
+    """Start the Foxglove server on the monitor's bus (closed with ``served``); its line."""
+    from logs import foxglove_live
+
+    scenario = None
+    if ns.scenario:
+        from swarm.config import load_scenario
+
+        scenario = load_scenario(ns.scenario)
+    live, fox_feed = foxglove_live.open_live(bus, swarm=swarm, scenario=scenario,
+                                             endpoint=endpoint, allow_control=ns.allow_control,
+                                             backlog=ns.foxglove_backlog)
+    served.callback(live.close)
+    served.callback(fox_feed.close)
+    line = foxglove_live.ready_line(live, f"swarm {swarm}")
+    if not sys.stdout.isatty():
+        print(line, flush=True)
+    return line
+
+
+def _run_headless(model: MonitorModel, feed: _Feed, stop: threading.Event) -> int:
+    """No terminal but a Foxglove view: keep the model fed until SIGINT/SIGTERM."""
+    import signal
+
+    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        while not stop.is_set():
+            feed.drain(model, timeout_s=0.2)
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+    return 0
+
+
 def _run_live(ns: argparse.Namespace, model: MonitorModel, feed: _Feed, ctl: Any,
-              stop: threading.Event) -> None:
+              stop: threading.Event, *, footer: str = "") -> None:
     from rich.console import Console
     from rich.live import Live
 
     console = Console()
     commands = KeyCommands()
     seq = 0
-    footer = ""
     period_s = 1.0 / ns.refresh
 
     def view() -> Any:

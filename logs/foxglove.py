@@ -15,6 +15,17 @@ well-known schemas, JSON-encoded, with the exact schema names and field layout
 - ``/foxglove/log`` — ``foxglove.Log`` for events: hold (and stale, which is a hold
   reason), emergency stop, resume, a link near its boundary (smallest margin below
   ``near_boundary_m``) or out of s̃, a pair inside the collision radius.
+- ``/tf`` — ``foxglove.FrameTransforms`` with each scene: frame ``world`` → frame
+  ``<agent>`` (the UAV's position, yaw about +z), so a 3D panel has a frame tree to follow
+  a UAV with no set-up.
+- ``/fovswarm/links`` — ``fovswarm.LinkMargins`` per AgentStatus: each of the agent's links
+  with its label ``<agent>-><target>`` and smallest margin ``margin_m`` (a Plot panel draws
+  ``/fovswarm/links.links[:]{label=="uav1->uav2"}.margin_m``, or the dynamic series
+  labelled by ``label``).
+- ``/fovswarm/agents`` — ``fovswarm.AgentModes`` with each scene: one row per agent (mode,
+  hold reason, links held, smallest margin, position) for a Table panel.
+
+The live Foxglove server (:mod:`logs.foxglove_live`) publishes these same bytes.
 
 The geometry needs the scenario (sectors, radii); without one the scene shows UAVs and
 links only. Pure apart from msgspec/numpy: no clocks, no I/O; times come in as t_ns.
@@ -33,11 +44,17 @@ import numpy as np
 from swarm.messages import AgentStatus, Pose, VelocityCmd
 
 __all__ = [
+    "AGENTS_TOPIC",
+    "AGENT_MODES",
+    "FRAME_TRANSFORMS",
+    "LINKS_TOPIC",
+    "LINK_MARGINS",
     "LOG",
     "LOG_TOPIC",
     "POSE_IN_FRAME",
     "SCENE_TOPIC",
     "SCENE_UPDATE",
+    "TF_TOPIC",
     "Derived",
     "FoxgloveDeriver",
     "channel_schema",
@@ -48,8 +65,14 @@ __all__ = [
 POSE_IN_FRAME: Final[str] = "foxglove.PoseInFrame"
 SCENE_UPDATE: Final[str] = "foxglove.SceneUpdate"
 LOG: Final[str] = "foxglove.Log"
+FRAME_TRANSFORMS: Final[str] = "foxglove.FrameTransforms"
+LINK_MARGINS: Final[str] = "fovswarm.LinkMargins"
+AGENT_MODES: Final[str] = "fovswarm.AgentModes"
 SCENE_TOPIC: Final[str] = "/foxglove/scene"
 LOG_TOPIC: Final[str] = "/foxglove/log"
+TF_TOPIC: Final[str] = "/tf"
+LINKS_TOPIC: Final[str] = "/fovswarm/links"
+AGENTS_TOPIC: Final[str] = "/fovswarm/agents"
 FRAME_ID: Final[str] = "world"
 
 LEVEL_INFO: Final[int] = 2
@@ -130,10 +153,36 @@ _SCHEMAS: Final[dict[str, dict[str, Any]]] = {
             {"title": t, "const": i} for i, t in
             enumerate(("UNKNOWN", "DEBUG", "INFO", "WARNING", "ERROR", "FATAL"))]},
         "message": _STR, "name": _STR, "file": _STR, "line": {"type": "integer", "minimum": 0}}),
+    FRAME_TRANSFORMS: _obj(FRAME_TRANSFORMS, {"transforms": _array(_obj("foxglove.FrameTransform", {
+        "timestamp": _TIME, "parent_frame_id": _STR, "child_frame_id": _STR,
+        "translation": _VEC3, "rotation": _QUAT}))}),
 }
 for _name, _schema in _SCHEMAS.items():
     _schema["$comment"] = (f"Subset of Foxglove's {_name} JSON Schema (foxglove/foxglove-sdk "
                            "schemas/jsonschema) covering the fields fovswarm writes")
+_NULLABLE_NUM: Final = {"type": ["number", "null"]}
+_SCHEMAS[LINK_MARGINS] = _obj(LINK_MARGINS, {
+    "timestamp": _TIME, "agent": _STR,
+    "links": _array(_obj("fovswarm.LinkMargin", {
+        "label": _STR, "source": _STR, "target": _STR,
+        "sector": {"type": "integer", "minimum": 0},
+        "margin_m": _NUM,
+        "margins_m": {"type": "array", "items": _NUM, "minItems": 4, "maxItems": 4},
+        "inside_sector": _BOOL, "inside_approx": _BOOL, "in_collision": _BOOL,
+        "energy": _NUM}))})
+_SCHEMAS[LINK_MARGINS]["$comment"] = (
+    "fovswarm: one AgentStatus's links; margin_m = the smallest of margins_m (m, > 0 inside "
+    "s~); label '<agent>-><target>' names the link")
+_SCHEMAS[AGENT_MODES] = _obj(AGENT_MODES, {
+    "timestamp": _TIME,
+    "agents": _array(_obj("fovswarm.AgentMode", {
+        "agent": _STR, "mode": _STR, "hold_reason": _STR,
+        "links_held": {"type": "integer", "minimum": 0},
+        "links": {"type": "integer", "minimum": 0},
+        "min_margin_m": _NULLABLE_NUM, "x_m": _NUM, "y_m": _NUM, "z_m": _NUM}))})
+_SCHEMAS[AGENT_MODES]["$comment"] = (
+    "fovswarm: each agent's latest mode (idle/track/hold/estop/unknown), its links held "
+    "(inside s~) of its links, the smallest margin (m) and position (world ENU, m)")
 
 
 def channel_schema(name: str) -> bytes:
@@ -312,6 +361,7 @@ class FoxgloveDeriver:
             out.append((pose_topic(msg.agent), POSE_IN_FRAME, log_time_ns, _ENC.encode(body)))
         elif kind == "status" and isinstance(msg, AgentStatus):
             out.extend(self._status_events(msg, log_time_ns))
+            out.append(self.link_margins(msg, log_time_ns))
         elif kind == "cmd" and isinstance(msg, VelocityCmd):
             pass  # modes and reasons come from status (one event per transition)
         else:
@@ -321,7 +371,44 @@ class FoxgloveDeriver:
             if scene is not None:
                 self._last_scene_ns = log_time_ns
                 out.append(scene)
+                out.append(self.transforms(log_time_ns))
+                out.append(self.agent_modes(log_time_ns))
         return out
+
+    def link_margins(self, st: AgentStatus, log_time_ns: int) -> Derived:
+        """The ``fovswarm.LinkMargins`` of one status on /fovswarm/links (margins in m)."""
+        links = [{"label": f"{st.agent}->{ln.target}", "source": st.agent, "target": ln.target,
+                  "sector": ln.sector, "margin_m": min(ln.margins_m),
+                  "margins_m": list(ln.margins_m), "inside_sector": ln.inside_sector,
+                  "inside_approx": ln.inside_approx, "in_collision": ln.in_collision,
+                  "energy": ln.energy} for ln in st.links]
+        body = {"timestamp": stamp(st.t_ns), "agent": st.agent, "links": links}
+        return (LINKS_TOPIC, LINK_MARGINS, log_time_ns, _ENC.encode(body))
+
+    def transforms(self, log_time_ns: int) -> Derived:
+        """``foxglove.FrameTransforms`` world → <agent> for every agent with a pose (/tf)."""
+        ts = stamp(log_time_ns)
+        tfs = [{"timestamp": ts, "parent_frame_id": FRAME_ID, "child_frame_id": agent,
+                "translation": {"x": float(v.pos_m[0]), "y": float(v.pos_m[1]), "z": v.z_m},
+                "rotation": _quat_yaw(v.yaw_rad)}
+               for agent, v in self._agents.items() if v.pos_m is not None]
+        return (TF_TOPIC, FRAME_TRANSFORMS, log_time_ns, _ENC.encode({"transforms": tfs}))
+
+    def agent_modes(self, log_time_ns: int) -> Derived:
+        """``fovswarm.AgentModes`` (one row per agent with a pose) on /fovswarm/agents."""
+        rows = []
+        for agent, v in self._agents.items():
+            if v.pos_m is None:
+                continue
+            margins = [min(ln.margins_m) for ln in v.links]
+            rows.append({"agent": agent, "mode": v.mode or "unknown",
+                         "hold_reason": v.hold_reason,
+                         "links_held": sum(1 for ln in v.links if ln.inside_approx),
+                         "links": len(v.links),
+                         "min_margin_m": min(margins) if margins else None,
+                         "x_m": float(v.pos_m[0]), "y_m": float(v.pos_m[1]), "z_m": v.z_m})
+        body = {"timestamp": stamp(log_time_ns), "agents": rows}
+        return (AGENTS_TOPIC, AGENT_MODES, log_time_ns, _ENC.encode(body))
 
     def log(self, t_ns: int, level: int, message: str, name: str) -> Derived:
         """A foxglove.Log message on /foxglove/log."""

@@ -289,6 +289,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--tolerance", type=float, default=1e-9,
                    help="--verify fails (exit 1) above this deviation, m/s (default 1e-9)")
     p.add_argument("--json", action="store_true", help="machine-readable output")
+    from logs.foxglove_live import add_foxglove_arguments
+
+    add_foxglove_arguments(p, control=False)
     _bus.add_bus_arguments(p)
     return p
 
@@ -328,6 +331,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not speed > 0:
             print("swarm replay: --speed must be > 0 (0 = as fast as possible)", file=sys.stderr)
             return 2
+        if args.foxglove is not None:
+            return _serve_foxglove(rec, args, speed)
         try:
             opts = _bus.options_from_args(args)
         except ValueError as err:
@@ -355,3 +360,52 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"swarm replay: sent {stats.sent} messages on {len(stats.per_key)} keys in "
                   f"{stats.duration_s:.1f} s (max lag {stats.max_lag_s * 1e3:.1f} ms)")
     return 0
+
+
+def _serve_foxglove(rec: Recording, args: argparse.Namespace, speed: float) -> int:
+    """``swarm replay FILE --foxglove [HOST:]PORT``: the recording to Foxglove (not zenoh),
+    at its timing with Foxglove's playback controls, until SIGINT/SIGTERM."""
+    import signal
+
+    from logs import foxglove_live
+
+    try:
+        endpoint = foxglove_live.check_foxglove_arguments(args)
+        assert endpoint is not None
+        try:
+            scenario = load_recorded_scenario(rec, args.scenario)
+        except ValueError:
+            scenario = None  # no attachment: the scene shows UAVs and links only
+        swarm = scenario.swarm if scenario is not None else _recorded_swarm(rec)
+        live = foxglove_live.FoxgloveLive(
+            swarm=swarm, scenario=scenario, host=endpoint[0], port=endpoint[1],
+            backlog=args.foxglove_backlog, playback_range_ns=(rec.start_ns, rec.end_ns))
+    except (ValueError, OSError) as err:
+        print(f"swarm replay: {err}", file=sys.stderr)
+        return 2 if isinstance(err, ValueError) else 1
+    stop = threading.Event()
+    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        player = foxglove_live.RecordingPlayer(rec, live, select_channels(rec, args.topics),
+                                               speed=foxglove_live.finite_speed(speed))
+        thread = player.start()
+        print(foxglove_live.ready_line(live, f"replaying {args.file}"), flush=True)
+        stop.wait()
+        player.stop.set()
+        thread.join(5.0)
+    finally:
+        live.close()
+        for s, h in previous.items():
+            signal.signal(s, h)
+    print(f"swarm replay: {player.sent} messages replayed; {live.status_line()}", flush=True)
+    return 0
+
+
+def _recorded_swarm(rec: Recording) -> str:
+    """The swarm id of the recording's keys (``swarm/<swarm>/...``), or ValueError."""
+    for ch in rec.channels.values():
+        try:
+            return _keys.parse_key(ch.topic).swarm
+        except _keys.KeyFormatError:
+            continue
+    raise ValueError(f"{rec.path}: no zenoh-key channel names the swarm")

@@ -42,6 +42,10 @@ _GROUPS: dict[str, dict[str, tuple[str, str, str]]] = {
     "log": {
         "recover": ("logs.recorder", "recover_main", "make a valid MCAP from a crashed recording"),
     },
+    "foxglove": {
+        "layout": ("logs.foxglove_live", "layout_main", "write a Foxglove layout (import once)"),
+        "serve": ("logs.foxglove_live", "serve_main", "serve a swarm's bus to Foxglove"),
+    },
     "keys": {
         "init": ("swarm.security", "keys_init_main", "make a CA, certificates and zenoh configs"),
     },
