@@ -58,6 +58,7 @@ __all__ = [
     "Derived",
     "FoxgloveDeriver",
     "channel_schema",
+    "derived_topics",
     "pose_topic",
     "stamp",
 ]
@@ -85,6 +86,13 @@ _ENC: Final = msgspec.json.Encoder()
 def pose_topic(agent: str) -> str:
     """``/foxglove/<agent>/pose``."""
     return f"/foxglove/{agent}/pose"
+
+
+def derived_topics(agents: Sequence[str]) -> list[tuple[str, str]]:
+    """(topic, schema name) of every derived channel for these agents (pre-advertising)."""
+    return [*((pose_topic(a), POSE_IN_FRAME) for a in agents), (SCENE_TOPIC, SCENE_UPDATE),
+            (TF_TOPIC, FRAME_TRANSFORMS), (LOG_TOPIC, LOG), (LINKS_TOPIC, LINK_MARGINS),
+            (AGENTS_TOPIC, AGENT_MODES)]
 
 
 def stamp(t_ns: int) -> dict[str, int]:

@@ -354,6 +354,8 @@ class FoxgloveLive:
         self._fg = foxglove
         capabilities = []
         services = []
+        if playback_range_ns is not None:
+            capabilities.append(Capability.Time)  # the replay broadcasts its time
         if control is not None:
             capabilities.append(Capability.Services)
             services.append(self._control_service())
@@ -375,6 +377,20 @@ class FoxgloveLive:
         self._last_status_s = 0.0
         self._last_outbox: dict[str, int] = {}
         self._closed = False
+        if scenario is not None:
+            self.advertise(scenario.ids)
+
+    def advertise(self, agents: Sequence[str], keys: Sequence[str] = ()) -> None:
+        """Create the channels of these agents (raw keys of every kind, ``ctl``, the derived
+        ones) and of ``keys`` now, so that a client can subscribe before data flows."""
+        for agent in agents:
+            for kind in _keys.KINDS:
+                self._route(_keys.agent_key(self.swarm, agent, kind))
+        self._route(_keys.ctl_key(self.swarm))
+        for key in keys:
+            self._route(key)
+        for topic, schema_name in fg.derived_topics(agents):
+            self._derived_channel(topic, schema_name)
 
     # ---- lifecycle --------------------------------------------------------------
     @property
@@ -449,15 +465,19 @@ class FoxgloveLive:
     def publish_derived(self, derived: Sequence[fg.Derived]) -> None:
         """Log derived Foxglove messages on their channels (created on first use)."""
         for topic, schema_name, t_ns, data in derived:
-            channel = self._derived.get(topic)
-            if channel is None:
-                schema = self._fg.Schema(name=schema_name, encoding="jsonschema",
-                                         data=fg.channel_schema(schema_name))
-                channel = self._derived[topic] = self._fg.Channel(
-                    topic, schema=schema, message_encoding="json", context=self._ctx,
-                    metadata={"fovswarm.derived": "true"})
+            channel = self._derived.get(topic) or self._derived_channel(topic, schema_name)
             channel.log(data, log_time=t_ns)
             self.counts.published += 1
+
+    def _derived_channel(self, topic: str, schema_name: str) -> Any:
+        channel = self._derived.get(topic)
+        if channel is None:
+            schema = self._fg.Schema(name=schema_name, encoding="jsonschema",
+                                     data=fg.channel_schema(schema_name))
+            channel = self._derived[topic] = self._fg.Channel(
+                topic, schema=schema, message_encoding="json", context=self._ctx,
+                metadata={"fovswarm.derived": "true"})
+        return channel
 
     # ---- status -----------------------------------------------------------------
     def status(self) -> dict[str, Any]:
@@ -635,6 +655,7 @@ class RecordingPlayer:
         self.ended = False
         self.sent = 0
         live.player = self
+        live.advertise((), [self._topics[cid] for cid in self._cids])
 
     # ---- requests (SDK thread) --------------------------------------------------
     def on_request(self, request: Any) -> Any:

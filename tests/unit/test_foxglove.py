@@ -67,13 +67,38 @@ def _run_paper() -> list[fg.Derived]:
     return out
 
 
+VENDORED = (fg.POSE_IN_FRAME, fg.SCENE_UPDATE, fg.LOG)
+
+
+def sdk_frame_transforms(body: dict) -> object:
+    """Build foxglove-sdk's own FrameTransforms from a /tf JSON body: its classes take only
+    the fields and types of Foxglove's schema (TypeError otherwise), and encode it."""
+    import foxglove.messages as fm
+
+    tfs = [fm.FrameTransform(
+        timestamp=fm.Timestamp(sec=t["timestamp"]["sec"], nsec=t["timestamp"]["nsec"]),
+        parent_frame_id=t["parent_frame_id"], child_frame_id=t["child_frame_id"],
+        translation=fm.Vector3(**t["translation"]), rotation=fm.Quaternion(**t["rotation"]))
+        for t in body["transforms"]]
+    msg = fm.FrameTransforms(transforms=tfs)
+    assert msg.encode()
+    assert set(body) == {"transforms"}
+    return msg
+
+
 def test_every_derived_message_validates_against_foxglove_schemas() -> None:
     derived = _run_paper()
     kinds = {name for _, name, _, _ in derived}
-    assert kinds == {fg.POSE_IN_FRAME, fg.SCENE_UPDATE, fg.LOG}
+    assert kinds == {fg.POSE_IN_FRAME, fg.SCENE_UPDATE, fg.LOG, fg.FRAME_TRANSFORMS,
+                     fg.LINK_MARGINS, fg.AGENT_MODES}
+    assert {(t, n) for t, n, _, _ in derived} <= set(fg.derived_topics(
+        ["uav1", "uav2", "uav3", "uav4"]))
     for topic, name, _t, data in derived:
         body = json.loads(data)
-        _validator(name).validate(body)
+        if name in VENDORED:
+            _validator(name).validate(body)
+        elif name == fg.FRAME_TRANSFORMS:
+            sdk_frame_transforms(body)
         # also against the schema stored with the channel in the MCAP file
         jsonschema.Draft202012Validator(json.loads(fg.channel_schema(name))).validate(body)
         if name == fg.POSE_IN_FRAME:
@@ -146,3 +171,18 @@ def test_sector_arcs_lie_on_their_circles_inside_the_true_sector() -> None:
     ang = np.abs(np.arctan2(pts[:, 1], pts[:, 0]))
     assert np.all(r <= rho + 1e-3)
     assert np.all((ang <= beta / 2 + 1e-3) | (r < 1e-3))
+
+
+def test_tf_links_and_modes_carry_the_swarm() -> None:
+    derived = _run_paper()
+    tf = [json.loads(d) for t, _, _, d in derived if t == fg.TF_TOPIC][-1]
+    frames = {x["child_frame_id"]: x for x in tf["transforms"]}
+    assert set(frames) == {"uav1", "uav2", "uav3", "uav4"}
+    assert frames["uav2"]["parent_frame_id"] == "world"
+    assert frames["uav2"]["translation"] == {"x": 4.5, "y": 1.0, "z": 5.0}
+    links = [json.loads(d) for t, _, _, d in derived if t == fg.LINKS_TOPIC]
+    assert [x["links"][0]["margin_m"] for x in links] == [1.0, 0.1, -0.1]  # min of (m, 1, 2, 3)
+    assert links[0]["links"][0]["label"] == "uav1->uav2" and links[0]["agent"] == "uav1"
+    modes = [json.loads(d) for t, _, _, d in derived if t == fg.AGENTS_TOPIC][-1]
+    row = next(r for r in modes["agents"] if r["agent"] == "uav1")
+    assert row["mode"] == "estop" and row["links_held"] == 0 and row["min_margin_m"] == -0.1
