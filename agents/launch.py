@@ -352,7 +352,7 @@ class Launch:
                       token=None, ready=_ready_word)
         if self.cfg.foxglove is not None:
             self._add("foxglove", "foxglove",
-                      swarm_argv("foxglove", "serve", "--listen", self.cfg.foxglove,
+                      swarm_argv("foxglove", "serve", "--foxglove", self.cfg.foxglove,
                                  "--swarm", self.swarm, "--scenario", sc,
                                  "--foxglove-backlog", str(self.cfg.foxglove_backlog),
                                  *(["--allow-control"] if self.cfg.allow_control else []),

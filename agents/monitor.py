@@ -737,37 +737,43 @@ def main(argv: Sequence[str] | None = None) -> int:
     opts = busmod.options_from_args(ns)
     feed = _Feed()
     stop = threading.Event()
-    with busmod.Bus.open(opts) as bus, contextlib.ExitStack() as served:
-        bus.subscribe_raw(keys.swarm_glob(model.swarm), feed.on_sample)
-        bus.subscribe_liveliness(_alive_glob(model.swarm), feed.on_alive)
-        footer = ""
-        if endpoint is not None:
-            footer = _serve_foxglove(ns, model.swarm, endpoint, bus, served)
-        if endpoint is not None and not ns.once and not sys.stdout.isatty():
-            return _run_headless(model, feed, stop)
-        if ns.once:
-            deadline = time.monotonic() + ns.wait
-            while time.monotonic() < deadline:
-                feed.drain(model, timeout_s=deadline - time.monotonic())
-            snap = model.snapshot(time.monotonic())
-            if ns.json:
-                print(json.dumps(snap), flush=True)
-            else:
-                from rich.console import Console
+    live = None
+    try:
+        with busmod.Bus.open(opts) as bus, contextlib.ExitStack() as served:
+            bus.subscribe_raw(keys.swarm_glob(model.swarm), feed.on_sample)
+            bus.subscribe_liveliness(_alive_glob(model.swarm), feed.on_alive)
+            footer = ""
+            if endpoint is not None:
+                live, footer = _serve_foxglove(ns, model.swarm, endpoint, bus, served)
+            if endpoint is not None and not ns.once and not sys.stdout.isatty():
+                return _run_headless(model, feed, stop)
+            if ns.once:
+                deadline = time.monotonic() + ns.wait
+                while time.monotonic() < deadline:
+                    feed.drain(model, timeout_s=deadline - time.monotonic())
+                snap = model.snapshot(time.monotonic())
+                if ns.json:
+                    print(json.dumps(snap), flush=True)
+                else:
+                    from rich.console import Console
 
-                Console().print(render(model, time.monotonic()))
-            return 0
-        token_key = _process_alive_key(model.swarm)
-        token = bus.liveliness_token(token_key) if token_key else None
-        ctl = bus.publisher(keys.ctl_key(model.swarm), reliable=True)
-        try:
-            _run_live(ns, model, feed, ctl, stop, footer=footer)
-        except KeyboardInterrupt:
-            pass
-        finally:
-            if token is not None:
-                with contextlib.suppress(Exception):
-                    token.undeclare()
+                    Console().print(render(model, time.monotonic()))
+                return 0
+            token_key = _process_alive_key(model.swarm)
+            token = bus.liveliness_token(token_key) if token_key else None
+            ctl = bus.publisher(keys.ctl_key(model.swarm), reliable=True)
+            try:
+                _run_live(ns, model, feed, ctl, stop, footer=footer)
+            except KeyboardInterrupt:
+                pass
+            finally:
+                if token is not None:
+                    with contextlib.suppress(Exception):
+                        token.undeclare()
+    finally:
+        if live is not None:
+            # a client that stopped reading would hold the exit for ~50 s
+            foxglove_live.exit_process(0, live)
     return 0
 
 
@@ -776,8 +782,9 @@ def _process_alive_key(swarm: str) -> str | None:
 
 
 def _serve_foxglove(ns: argparse.Namespace, swarm: str, endpoint: tuple[str, int], bus: Any,
-                    served: contextlib.ExitStack) -> str:
-    """Start the Foxglove server on the monitor's bus (closed with ``served``); its line."""
+                    served: contextlib.ExitStack) -> tuple[Any, str]:
+    """Start the Foxglove server on the monitor's bus (its feed stops with ``served``, the
+    caller closes the server after the bus); the server and its line."""
     from logs import foxglove_live
 
     scenario = None
@@ -788,12 +795,11 @@ def _serve_foxglove(ns: argparse.Namespace, swarm: str, endpoint: tuple[str, int
     live, fox_feed = foxglove_live.open_live(bus, swarm=swarm, scenario=scenario,
                                              endpoint=endpoint, allow_control=ns.allow_control,
                                              backlog=ns.foxglove_backlog)
-    served.callback(live.close)
     served.callback(fox_feed.close)
     line = foxglove_live.ready_line(live, f"swarm {swarm}")
     if not sys.stdout.isatty():
         print(line, flush=True)
-    return line
+    return live, line
 
 
 def _run_headless(model: MonitorModel, feed: _Feed, stop: threading.Event) -> int:

@@ -377,6 +377,7 @@ class FoxgloveLive:
         self._last_status_s = 0.0
         self._last_outbox: dict[str, int] = {}
         self._closed = False
+        self._stopped = threading.Event()
         if scenario is not None:
             self.advertise(scenario.ids)
 
@@ -403,13 +404,28 @@ class FoxgloveLive:
         """The SDK's WebSocketServer (time and playback state broadcasts)."""
         return self._server
 
-    def close(self) -> None:
-        """Stop the server (idempotent); closes every channel."""
+    def close(self, timeout_s: float = 2.0) -> bool:
+        """Stop the server (idempotent); False if it did not stop within ``timeout_s``.
+
+        The SDK's stop waits for every client's connection to wind down, and a stuck
+        client (measured: one that stopped reading) holds it about 50 s; so the stop runs
+        in a thread and a caller that must exit uses :func:`exit_process` instead.
+        """
         if self._closed:
-            return
+            return self._stopped.is_set()
         self._closed = True
-        with contextlib.suppress(Exception):
-            self._server.stop()
+
+        def stop() -> None:
+            with contextlib.suppress(Exception):
+                self._server.stop()
+            self._stopped.set()
+
+        threading.Thread(target=stop, name="foxglove-stop", daemon=True).start()
+        if not self._stopped.wait(timeout_s):
+            log.warning("foxglove: the server did not stop within %.1f s (a client that "
+                        "stopped reading holds it)", timeout_s)
+            return False
+        return True
 
     def __enter__(self) -> FoxgloveLive:
         return self
@@ -869,7 +885,7 @@ def ready_line(live: FoxgloveLive, what: str) -> str:
 
 
 def serve_main(argv: Sequence[str] | None = None) -> int:
-    """``swarm foxglove serve --listen [HOST:]PORT --swarm S [--scenario S] [--allow-control]``.
+    """``swarm foxglove serve --foxglove [HOST:]PORT --swarm S [--scenario S] [--allow-control]``.
 
     The process ``swarm up --foxglove`` starts: serves the bus until SIGINT/SIGTERM.
     """
@@ -880,7 +896,8 @@ def serve_main(argv: Sequence[str] | None = None) -> int:
 
     p = argparse.ArgumentParser(prog="swarm foxglove serve",
                                 description="Serve a swarm's bus to Foxglove (WebSocket).")
-    p.add_argument("--listen", required=True, metavar="[HOST:]PORT", help="where to listen")
+    p.add_argument("--foxglove", required=True, metavar="[HOST:]PORT",
+                   help=f"where to serve (host default {DEFAULT_HOST})")
     p.add_argument("--swarm", default=None, help="swarm id (default: the scenario's)")
     p.add_argument("--scenario", default=None, help="scenario name or TOML path (sectors)")
     p.add_argument("--allow-control", action="store_true",
@@ -890,7 +907,7 @@ def serve_main(argv: Sequence[str] | None = None) -> int:
     _bus.add_bus_arguments(p)
     args = p.parse_args(argv)
     try:
-        endpoint = parse_endpoint(args.listen, "--listen")
+        endpoint = parse_endpoint(args.foxglove)
         scenario = None
         if args.scenario:
             from swarm.config import load_scenario
@@ -929,7 +946,20 @@ def serve_main(argv: Sequence[str] | None = None) -> int:
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
-    return 0
+    return exit_process(0, live)
+
+
+def exit_process(code: int, live: FoxgloveLive) -> int:
+    """Return ``code``, or end the process now with it if ``live`` did not stop in time:
+    the SDK's exit hook would wait for a stuck client again (about 50 s)."""
+    if live.close():
+        return code
+    import os
+    import sys
+
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def finite_speed(speed: float) -> float:

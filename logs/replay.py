@@ -398,7 +398,7 @@ def _serve_foxglove(rec: Recording, args: argparse.Namespace, speed: float) -> i
         for s, h in previous.items():
             signal.signal(s, h)
     print(f"swarm replay: {player.sent} messages replayed; {live.status_line()}", flush=True)
-    return 0
+    return foxglove_live.exit_process(0, live)
 
 
 def _recorded_swarm(rec: Recording) -> str:

@@ -57,7 +57,8 @@ class FoxgloveClient:
     def open(cls, port: int, *, host: str = "127.0.0.1", timeout_s: float = 10.0,
              max_queue: int | None = 64) -> FoxgloveClient:
         ws = connect(f"ws://{host}:{port}", subprotocols=[SUBPROTOCOL],
-                     open_timeout=timeout_s, max_size=None, max_queue=max_queue)
+                     open_timeout=timeout_s, max_size=None, max_queue=max_queue,
+                     ping_interval=None)  # no keepalive: a stuck test client stays connected
         ws.__enter__()  # the context-manager form (the other one is deprecated); close() exits
         client = cls(ws)
         client.wait(lambda c: bool(c.server_info), timeout_s)

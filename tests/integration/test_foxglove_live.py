@@ -428,3 +428,140 @@ def test_server_status_channel_reports_counters(live_server: FoxgloveLive) -> No
         client.wait(lambda c: c.topic_frames(SERVER_TOPIC), 5, "a status message")
         body = json.loads(client.topic_frames(SERVER_TOPIC)[-1].payload)
         assert body["invalid"] == 1 and body["clients"] >= 1 and body["subscriptions"] == 1
+
+
+def _proc_cpu_s(pid: int) -> float:
+    """utime + stime of a process, s (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _serve_pid(port: int) -> int:
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                cmd = (entry / "cmdline").read_bytes().split(b"\0")
+            except OSError:
+                continue
+            if b"serve" in cmd and f"127.0.0.1:{port}".encode() in cmd:
+                return int(entry.name)
+    raise AssertionError(f"no swarm foxglove serve process on port {port}")
+
+
+def _cmd_latencies_ms(mcap: Path, split_ns: int) -> tuple[list[float], list[float]]:
+    """Each control step's uwb-sample -> command latency (cmd.t_ns - cmd.src_t_ns, one host
+    clock), ms, while tracking: before and after ``split_ns``."""
+    before: list[float] = []
+    after: list[float] = []
+    with open_recording(mcap) as rec:
+        cmds = {cid for cid, ch in rec.channels.items()
+                if ch.topic.endswith("/cmd") and ch.schema_id != 0}
+        for _cid, _seq, _log, _pub, data in rec.messages(channel_ids=cmds):
+            cmd = msgs.decode(msgs.VelocityCmd, data)
+            if cmd.src_t_ns == 0 or cmd.mode != "track":
+                continue
+            (before if cmd.t_ns < split_ns else after).append((cmd.t_ns - cmd.src_t_ns) / 1e6)
+    return before, after
+
+
+def _pct(values: list[float], q: float) -> float:
+    s = sorted(values)
+    return s[min(len(s) - 1, int(q * len(s)))]
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_swarm_up_serves_foxglove_and_a_stuck_client_does_not_slow_the_agents(
+        tmp_path: Path) -> None:
+    """``swarm up paper --duration 30 --foxglove 127.0.0.1:PORT``: a client sees the scene
+    and every UAV's pose (valid against Foxglove's schemas) while it flies; halfway a second
+    client subscribes to everything and never reads. The agents' command latency before
+    and after (same run) is printed with the server's CPU."""
+    from conftest import free_port
+
+    port = free_port()
+    out_dir = tmp_path / "run"
+    log = tmp_path / "up.log"
+    proc = _start(_swarm("up", "paper", "--duration", "30", "--foxglove", f"127.0.0.1:{port}",
+                         "--out", str(out_dir), "--json"), log)
+    stop = threading.Event()
+    reader_errors: list[BaseException] = []
+    good: FoxgloveClient | None = None
+    stuck: FoxgloveClient | None = None
+    thread: threading.Thread | None = None
+    try:
+        deadline = time.monotonic() + 90
+        while good is None:
+            try:
+                good = FoxgloveClient.open(port, timeout_s=2)
+            except OSError:
+                if proc.poll() is not None or time.monotonic() > deadline:
+                    pytest.fail(f"no Foxglove server on {port}:\n{log.read_text()}")
+                time.sleep(0.2)  # polling for the child to listen, bounded above
+        poses = [fg.pose_topic(a) for a in IDS]
+        good.wait(lambda c: {fg.SCENE_TOPIC, *poses} <= set(c.channels), 30, "the channels")
+        assert good.channels[fg.SCENE_TOPIC]["schemaName"] == fg.SCENE_UPDATE
+        assert all(good.channels[p]["schemaName"] == fg.POSE_IN_FRAME for p in poses)
+        good.subscribe(fg.SCENE_TOPIC, *poses)
+        good.wait(lambda c: all(c.topic_frames(t) for t in (fg.SCENE_TOPIC, *poses)), 120,
+                  "scene and pose frames of every UAV")
+        scene_v, pose_v = _foxglove_validator(fg.SCENE_UPDATE), _foxglove_validator(
+            fg.POSE_IN_FRAME)
+        for f in good.frames[:400]:
+            (scene_v if f.topic == fg.SCENE_TOPIC else pose_v).validate(json.loads(f.payload))
+
+        def read() -> None:
+            from websockets.exceptions import ConnectionClosedOK
+
+            try:
+                while not stop.is_set():
+                    assert good is not None
+                    good.pump(0.05)
+                    del good.frames[:-1000]  # keep the newest only
+            except ConnectionClosedOK:
+                pass  # the run ended and its server with it
+            except BaseException as err:
+                reader_errors.append(err)
+
+        thread = threading.Thread(target=read, daemon=True)
+        thread.start()
+        while "sent start" not in log.read_text():
+            assert proc.poll() is None, log.read_text()
+            time.sleep(0.2)  # polling a log file, bounded by the test timeout
+        time.sleep(13.0)  # fly 13 s with one client: the 'before' window
+        server_pid = _serve_pid(port)
+        cpu0, wall0 = _proc_cpu_s(server_pid), time.monotonic()
+        stuck = FoxgloveClient.open(port, max_queue=1)
+        stuck.wait(lambda c: fg.SCENE_TOPIC in c.channels, 5, "channels")
+        split_ns = time.time_ns()
+        stuck.subscribe(*sorted(stuck.channels))
+        time.sleep(13.0)  # and 13 s more with a stuck client too
+        cpu1, wall1 = _proc_cpu_s(server_pid), time.monotonic()
+        rc = proc.wait(150)
+    finally:
+        stop.set()
+        if thread is not None:
+            thread.join(2)
+        for c in (good, stuck):
+            if c is not None:
+                c.close()
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGINT)
+            proc.wait(60)
+    text = log.read_text()
+    assert rc == 0, text
+    assert not reader_errors
+    before, after = _cmd_latencies_ms(out_dir / "run.mcap", split_ns)
+    assert len(before) > 500 and len(after) > 500
+    p50 = (_pct(before, 0.5), _pct(after, 0.5))
+    p99 = (_pct(before, 0.99), _pct(after, 0.99))
+    cpu_pct = 100 * (cpu1 - cpu0) / (wall1 - wall0)
+    serve_log = (out_dir / "logs" / "foxglove.log").read_text(errors="replace")
+    print(f"\ncommand latency p50 {p50[0]:.2f} -> {p50[1]:.2f} ms (ratio {p50[1] / p50[0]:.2f}), "
+          f"p99 {p99[0]:.2f} -> {p99[1]:.2f} ms (ratio {p99[1] / p99[0]:.2f}) "
+          f"without -> with a stuck client; {len(before)}/{len(after)} steps; "
+          f"foxglove server CPU {cpu_pct:.1f} % of a core (2 clients, 4 UAVs)\n"
+          f"{serve_log.strip().splitlines()[-1]}")
+    # a generous bound: a stuck client must not hold the agents up (it shares no queue
+    # with them); the figures are printed above
+    assert p50[1] / p50[0] < 2.0, (p50, p99)
