@@ -8,7 +8,8 @@ Foxglove WebSocket protocol (foxglove-sdk; subprotocol ``foxglove.sdk.v1``; defa
 - one raw channel per zenoh key (topic = the key, encoding ``json``, schema = the key's JSON
   Schema from :func:`swarm.messages.json_schema`, named after the message type): the payload
   bytes exactly as received (or recorded). A payload that fails validation is counted and
-  not published (the typed channel only carries what its schema describes).
+  not published (the typed channel only carries what its schema describes); a channel
+  nobody subscribes to costs no decoding unless it feeds the derived channels.
 - the derived channels of :class:`logs.foxglove.FoxgloveDeriver` (the recorder's code,
   hence the recorder's bytes): ``/foxglove/<agent>/pose`` (foxglove.PoseInFrame),
   ``/foxglove/scene`` (foxglove.SceneUpdate), ``/foxglove/log`` (foxglove.Log), ``/tf``
@@ -73,6 +74,8 @@ __all__ = [
     "layout_main",
     "parse_control_request",
     "parse_endpoint",
+    "render_main",
+    "render_scene",
     "serve_main",
 ]
 
@@ -468,13 +471,17 @@ class FoxgloveLive:
         if route.decoder is None:
             self.counts.unknown += 1
             return
+        base = route.channel.base
+        if not route.derive and not base.has_sinks():
+            return  # nobody subscribed, nothing derived: skip the validation too
         try:
             msg = route.decoder.decode(payload)
         except (msgspec.ValidationError, msgspec.DecodeError):
             self.counts.invalid += 1
             return
-        route.channel.log(payload, log_time=log_time_ns)
-        self.counts.published += 1
+        if base.has_sinks():
+            base.log(payload, log_time_ns)  # the SDK's channel, past its Python wrapper
+            self.counts.published += 1
         if route.derive:
             self.publish_derived(self._deriver.on_message(route.kind, msg, log_time_ns))
 
@@ -482,8 +489,9 @@ class FoxgloveLive:
         """Log derived Foxglove messages on their channels (created on first use)."""
         for topic, schema_name, t_ns, data in derived:
             channel = self._derived.get(topic) or self._derived_channel(topic, schema_name)
-            channel.log(data, log_time=t_ns)
-            self.counts.published += 1
+            if channel.base.has_sinks():
+                channel.base.log(data, t_ns)
+                self.counts.published += 1
 
     def _derived_channel(self, topic: str, schema_name: str) -> Any:
         channel = self._derived.get(topic)
@@ -862,6 +870,92 @@ def layout_main(argv: Sequence[str] | None = None) -> int:
             f.write(text)
     else:
         print(text, end="")
+    return 0
+
+
+# ------------------------------------------------------------------------- render
+def render_scene(scene: dict[str, Any], path: str, *, title: str = "") -> None:
+    """Draw a foxglove.SceneUpdate (JSON body) from above, as Foxglove's 3D panel shows it
+    in 2D mode (x east, y north, m): lines in their colours, UAV bodies, labels. PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(9, 5), dpi=120)
+    ax.set_facecolor("#15161a")
+
+    def rgba(c: dict[str, float]) -> tuple[float, float, float, float]:
+        return (c["r"], c["g"], c["b"], c["a"])
+
+    for entity in scene["entities"]:
+        for line in entity["lines"]:
+            xs = [p["x"] for p in line["points"]]
+            ys = [p["y"] for p in line["points"]]
+            width = 1.0 + 12.0 * line["thickness"]
+            if line["type"] == 2:  # LINE_LIST: segment pairs
+                for k in range(0, len(xs) - 1, 2):
+                    ax.plot(xs[k:k + 2], ys[k:k + 2], color=rgba(line["color"]), lw=width)
+                continue
+            if line["type"] == 1 and xs:  # LINE_LOOP: closed
+                xs, ys = [*xs, xs[0]], [*ys, ys[0]]
+            ax.plot(xs, ys, color=rgba(line["color"]), lw=width)
+        for cyl in entity["cylinders"]:
+            pos = cyl["pose"]["position"]
+            ax.add_patch(plt.Circle((pos["x"], pos["y"]), cyl["size"]["x"] / 2,
+                                    color=rgba(cyl["color"])))
+        for sph in entity["spheres"]:
+            pos = sph["pose"]["position"]
+            ax.add_patch(plt.Circle((pos["x"], pos["y"]), sph["size"]["x"] / 2,
+                                    color=rgba(sph["color"]), zorder=3))
+        for text in entity["texts"]:
+            pos = text["pose"]["position"]
+            ax.text(pos["x"], pos["y"] + 0.7, text["text"], color="white", ha="center",
+                    fontsize=9, zorder=4)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (east), m")
+    ax.set_ylabel("y (north), m")
+    ax.set_title(title or "/foxglove/scene (foxglove.SceneUpdate), seen from above")
+    ax.grid(color="#333", lw=0.5)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def render_main(argv: Sequence[str] | None = None) -> int:
+    """``swarm foxglove render FILE.mcap [--at S] -o scene.png``: one recorded scene."""
+    import sys
+
+    from logs._mcapio import McapFormatError, open_recording
+
+    p = argparse.ArgumentParser(prog="swarm foxglove render",
+                                description="Draw a recording's /foxglove/scene from above.")
+    p.add_argument("file", help="a recording (swarm record, swarm up, swarm simulate --out)")
+    p.add_argument("--at", type=float, default=None, metavar="S",
+                   help="the scene at S seconds after the first message (default: the last)")
+    p.add_argument("-o", "--out", required=True, help="PNG to write")
+    args = p.parse_args(argv)
+    try:
+        with open_recording(args.file) as rec:
+            cids = [c for c, ch in rec.channels.items() if ch.topic == fg.SCENE_TOPIC]
+            limit = None if args.at is None else rec.start_ns + int(args.at * 1e9)
+            chosen: tuple[int, bytes] | None = None
+            for _cid, _seq, log_ns, _pub, data in rec.messages(channel_ids=cids):
+                if limit is not None and log_ns > limit:
+                    break
+                chosen = (log_ns, bytes(data))
+            start = rec.start_ns
+    except (McapFormatError, OSError) as err:
+        print(f"swarm foxglove render: {args.file}: {err}", file=sys.stderr)
+        return 1
+    if chosen is None:
+        print(f"swarm foxglove render: {args.file}: no {fg.SCENE_TOPIC} message "
+              "(recorded with --no-foxglove?)", file=sys.stderr)
+        return 1
+    log_ns, data = chosen
+    render_scene(json.loads(data), args.out,
+                 title=f"{fg.SCENE_TOPIC} at t = {(log_ns - start) / 1e9:.1f} s")
+    print(f"swarm foxglove render: {args.out}")
     return 0
 
 

@@ -45,6 +45,7 @@ _GROUPS: dict[str, dict[str, tuple[str, str, str]]] = {
     "foxglove": {
         "layout": ("logs.foxglove_live", "layout_main", "write a Foxglove layout (import once)"),
         "serve": ("logs.foxglove_live", "serve_main", "serve a swarm's bus to Foxglove"),
+        "render": ("logs.foxglove_live", "render_main", "draw a recorded scene from above"),
     },
     "keys": {
         "init": ("swarm.security", "keys_init_main", "make a CA, certificates and zenoh configs"),
