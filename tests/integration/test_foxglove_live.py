@@ -185,17 +185,30 @@ def _bus_pair(endpoint: str) -> tuple[BusOptions, BusOptions]:
             BusOptions(mode="peer", listen=(), connect=(endpoint,), multicast=False))
 
 
+class _CtlWatch:
+    """Control messages seen on swarm/paper/ctl (zenoh thread appends, test thread waits)."""
+
+    def __init__(self) -> None:
+        self.got: list[msgs.Control] = []
+        self._cond = threading.Condition()
+
+    def on_ctl(self, _key: str, msg: msgs.Control) -> None:
+        with self._cond:
+            self.got.append(msg)
+            self._cond.notify_all()
+
+    def wait(self, n: int, timeout_s: float = 5.0) -> list[msgs.Control]:
+        with self._cond:
+            assert self._cond.wait_for(lambda: len(self.got) >= n, timeout_s), (
+                f"{len(self.got)} of {n} Control messages on ctl within {timeout_s} s")
+            return list(self.got)
+
+
 def test_allow_control_turns_a_call_into_a_control_on_ctl(zenoh_endpoint: str) -> None:
     server_opts, ground_opts = _bus_pair(zenoh_endpoint)
-    got: list[msgs.Control] = []
-    arrived = threading.Event()
-
-    def on_ctl(_key: str, msg: msgs.Control) -> None:
-        got.append(msg)
-        arrived.set()
-
+    watch = _CtlWatch()
     with Bus.open(server_opts) as server_bus, Bus.open(ground_opts) as ground:
-        ground.subscribe(keys.ctl_key("paper"), msgs.Control, on_ctl)
+        ground.subscribe(keys.ctl_key("paper"), msgs.Control, watch.on_ctl)
         server_bus.wait_settled()
         ground.wait_settled()
         with FoxgloveLive(swarm="paper", port=0,
@@ -209,8 +222,7 @@ def test_allow_control_turns_a_call_into_a_control_on_ctl(zenoh_endpoint: str) -
             client.wait(lambda c: call in c.responses, 5, "the service response")
             response = json.loads(client.responses[call])
             assert response["ok"] is True and response["issuer"].startswith("foxglove-")
-            assert arrived.wait(5.0), "no Control on swarm/paper/ctl"
-            ctl = got[0]
+            ctl = watch.wait(1)[0]
             assert (ctl.action, ctl.target, ctl.issuer) == ("hold", "*", response["issuer"])
             # a bad request is refused with a reason naming it, and sends nothing
             bad = client.call(svc["id"], b'{"action": "fly"}')
@@ -219,10 +231,7 @@ def test_allow_control_turns_a_call_into_a_control_on_ctl(zenoh_endpoint: str) -
             assert "'fly' is not one of" in failure["message"]
             targeted = client.call(svc["id"], b'{"action": "land", "target": "uav3"}')
             client.wait(lambda c: targeted in c.responses, 5, "the second response")
-            deadline = time.monotonic() + 5
-            while len(got) < 2 and time.monotonic() < deadline:
-                arrived.clear()
-                arrived.wait(0.1)
+            got = watch.wait(2)
             assert [(c.action, c.target) for c in got] == [("hold", "*"), ("land", "uav3")]
             st = live.status()
             assert (st["controls_accepted"], st["controls_refused"]) == (2, 1)
@@ -334,15 +343,9 @@ def test_swarm_monitor_foxglove_allow_control(tmp_path: Path, zenoh_endpoint: st
     """``swarm monitor --foxglove 127.0.0.1:0 --allow-control`` serves the bus and turns a
     client's hold into a Control on swarm/<swarm>/ctl."""
     server_opts, _ = _bus_pair(zenoh_endpoint)
-    got: list[msgs.Control] = []
-    arrived = threading.Event()
-
-    def on_ctl(_key: str, msg: msgs.Control) -> None:
-        got.append(msg)
-        arrived.set()
-
+    watch = _CtlWatch()
     with Bus.open(server_opts) as ground:
-        ground.subscribe(keys.ctl_key("paper"), msgs.Control, on_ctl)
+        ground.subscribe(keys.ctl_key("paper"), msgs.Control, watch.on_ctl)
         log = tmp_path / "monitor.log"
         proc = _start(_swarm("monitor", "--scenario", "paper", "--no-keys",
                              "--foxglove", "127.0.0.1:0", "--allow-control",
@@ -368,8 +371,8 @@ def test_swarm_monitor_foxglove_allow_control(tmp_path: Path, zenoh_endpoint: st
                                    b'{"action": "hold"}')
                 client.wait(lambda c: call in c.responses, 10, "the hold response")
                 issuer = json.loads(client.responses[call])["issuer"]
-                assert arrived.wait(5.0), "no Control on ctl"
-                assert (got[0].action, got[0].target, got[0].issuer) == ("hold", "*", issuer)
+                ctl = watch.wait(1)[0]
+                assert (ctl.action, ctl.target, ctl.issuer) == ("hold", "*", issuer)
         finally:
             rc = _stop(proc)
         assert rc == 0, log.read_text()
