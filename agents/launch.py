@@ -351,6 +351,8 @@ class Launch:
                       # process_alive_key form: wait on its 'ready' line only
                       token=None, ready=_ready_word)
         if self.cfg.foxglove is not None:
+            from logs.foxglove_live import parse_endpoint
+
             self._add("foxglove", "foxglove",
                       swarm_argv("foxglove", "serve", "--foxglove", self.cfg.foxglove,
                                  "--swarm", self.swarm, "--scenario", sc,
@@ -358,6 +360,9 @@ class Launch:
                                  *(["--allow-control"] if self.cfg.allow_control else []),
                                  *self._bus_args(endpoint, "ground")),
                       token=None, ready=_ready_word)
+            host, port = parse_endpoint(self.cfg.foxglove)
+            self.say(f"Foxglove: open ws://{host}:{port}"
+                     f"{' (controls allowed)' if self.cfg.allow_control else ''}")
         urls = dict(self.cfg.mavlink)
         if not self.external:
             base = free_udp_base(len(self.ids))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+from pathlib import Path
 
 import pytest
 
@@ -124,6 +125,19 @@ def test_swarm_up_plans_one_foxglove_server_on_the_ground_role(tmp_path) -> None
         "foxglove", "serve", "--foxglove", "0.0.0.0:8765"]
     assert "--allow-control" in argv and argv[argv.index("--swarm") + 1] == "paper"
     assert argv[argv.index("--connect") + 1] == "tcp/127.0.0.1:7447"
+    # --secure: the server's bus is a ground station's (the one role the ACL lets put on ctl)
+    secure = Launch(UpConfig(scenario="paper", out_dir=tmp_path / "r3", foxglove="8765",
+                             allow_control=True, secure=True), out=io.StringIO())
+    from swarm import security
+
+    security.init_keys(secure.keys_dir, swarm=secure.swarm, agents=secure.ids,
+                       grounds=("ground",), routers=("router",), sims=("sim",), force=True)
+    secure.plan("tls/127.0.0.1:7447")
+    (proc,) = [p for p in secure.procs if p.group == "foxglove"]
+    recorder = next(p for p in secure.procs if p.group == "recorder").child.argv
+    config = proc.child.argv[proc.child.argv.index("--zenoh-config") + 1]
+    assert config == recorder[recorder.index("--zenoh-config") + 1]
+    assert Path(config) == security.role_config_path(secure.keys_dir, "ground")
     plain = Launch(UpConfig(scenario="paper", out_dir=tmp_path / "r2"), out=io.StringIO())
     plain.plan("tcp/127.0.0.1:7447")
     assert not [p for p in plain.procs if p.group == "foxglove"]
