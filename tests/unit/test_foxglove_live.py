@@ -141,3 +141,28 @@ def test_swarm_up_plans_one_foxglove_server_on_the_ground_role(tmp_path) -> None
     plain = Launch(UpConfig(scenario="paper", out_dir=tmp_path / "r2"), out=io.StringIO())
     plain.plan("tcp/127.0.0.1:7447")
     assert not [p for p in plain.procs if p.group == "foxglove"]
+
+
+def test_swarm_foxglove_render_draws_a_recorded_scene(tmp_path) -> None:
+    from logs.foxglove_live import render_main
+    from logs.recorder import RecordingWriter
+    from swarm import keys
+    from swarm.messages import Pose
+
+    sc = load_scenario("paper")
+    rec = tmp_path / "r.mcap"
+    with open(rec, "wb") as f:
+        w = RecordingWriter(f, scenario=sc, swarm=sc.swarm, start_ns=10**18)
+        for k, agent in enumerate(sc.ids):
+            t = 10**18 + k
+            w.write_message(keys.agent_key(sc.swarm, agent, "pose"), Pose(
+                agent=agent, t_ns=t, seq=0, pos_m=(4.0 * k, 0.0, 5.0),
+                vel_mps=(0.0, 0.0, 0.0), src_t_ns=t), t)
+        w.finish()
+    out = tmp_path / "scene.png"
+    assert render_main([str(rec), "-o", str(out)]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    empty = tmp_path / "e.mcap"
+    with open(empty, "wb") as f:
+        RecordingWriter(f, swarm="paper", start_ns=10**18).finish()
+    assert render_main([str(empty), "-o", str(tmp_path / "x.png")]) == 1  # no scene in it
