@@ -583,3 +583,54 @@ def test_swarm_up_serves_foxglove_and_a_stuck_client_does_not_slow_the_agents(
           f"foxglove server CPU {cpu_pct:.1f} % of a core (4 UAVs); load average {load}\n"
           f"{serve_log.strip().splitlines()[-1]}")
     assert "slow-client events" in serve_log  # it stopped and summed up (bounded stop)
+
+
+def test_secure_bus_only_a_ground_certificate_controls(tmp_path: Path) -> None:
+    """Under --secure the zenoh ACL decides: a server on an agent's certificate answers
+    the call but its Control never reaches the swarm; on a ground certificate it does."""
+    from conftest import free_port
+
+    from swarm.security import init_keys, secure_bus_options
+
+    ks = init_keys(tmp_path / "keys", swarm="paper", agents=IDS)
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    watch = _CtlWatch()
+    raw: list[tuple[str, bytes]] = []
+    sentinel = threading.Event()
+
+    def on_raw(key: str, payload: bytes) -> None:
+        raw.append((key, bytes(payload)))
+        if bytes(payload).startswith(b"sentinel"):
+            sentinel.set()
+
+    def opts(role: str, **kw: tuple[str, ...]) -> BusOptions:
+        return secure_bus_options(ks.out_dir, role, **kw)
+
+    own = keys.agent_key("paper", "uav1", "status")
+    with Bus.open(opts("uav3", listen=(endpoint,))) as receiver:
+        receiver.subscribe(keys.ctl_key("paper"), msgs.Control, watch.on_ctl)
+        receiver.subscribe_raw(own, on_raw)
+        with Bus.open(opts("uav1", connect=(endpoint,))) as agent_bus, FoxgloveLive(
+                swarm="paper", port=0, control=BusControl(agent_bus, "paper")) as live, \
+                FoxgloveClient.open(live.port) as client:
+            deadline = time.monotonic() + 10
+            while not raw:  # the route to the receiver is up
+                assert time.monotonic() < deadline, "uav1's own key never arrived"
+                agent_bus.put_raw(own, b"probe", reliable=True)
+                time.sleep(0.1)  # between probes, bounded above
+            client.wait(lambda c: CONTROL_SERVICE in c.services, 5, "the service")
+            call = client.call(client.services[CONTROL_SERVICE]["id"], b'{"action": "hold"}')
+            client.wait(lambda c: call in c.responses, 5, "the response")
+            agent_bus.put_raw(own, b"sentinel", reliable=True)
+            assert sentinel.wait(5), "the sentinel after the control never arrived"
+            assert watch.got == [], "an agent's certificate put a Control on ctl"
+        with Bus.open(opts("ground", connect=(endpoint,))) as ground_bus, FoxgloveLive(
+                swarm="paper", port=0, control=BusControl(ground_bus, "paper")) as live, \
+                FoxgloveClient.open(live.port) as client:
+            client.wait(lambda c: CONTROL_SERVICE in c.services, 5, "the service")
+            deadline = time.monotonic() + 10
+            while not watch.got:  # a first put on a fresh route can be lost: repeat
+                assert time.monotonic() < deadline, "the ground's Control never arrived"
+                client.call(client.services[CONTROL_SERVICE]["id"], b'{"action": "hold"}')
+                client.pump(0.3)
+            assert watch.got[0].action == "hold" and watch.got[0].issuer.startswith("foxglove-")
