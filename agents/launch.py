@@ -154,6 +154,9 @@ class UpConfig:
     land_timeout_s: float | None = None
     #: bound on waiting after take-off for every agent's yaw and targets (start gate), s
     start_gate_timeout_s: float = 60.0
+    foxglove: str | None = None  # [HOST:]PORT of a live Foxglove server (swarm foxglove serve)
+    allow_control: bool = False
+    foxglove_backlog: int = 1024
 
 
 # ------------------------------------------------------------------------------ helpers
@@ -376,6 +379,19 @@ class Launch:
                       # its token is swarm/<s>/_recorder/alive, not the API's
                       # process_alive_key form: wait on its 'ready' line only
                       token=None, ready=_ready_word)
+        if self.cfg.foxglove is not None:
+            from logs.foxglove_live import parse_endpoint
+
+            self._add("foxglove", "foxglove",
+                      swarm_argv("foxglove", "serve", "--foxglove", self.cfg.foxglove,
+                                 "--swarm", self.swarm, "--scenario", sc,
+                                 "--foxglove-backlog", str(self.cfg.foxglove_backlog),
+                                 *(["--allow-control"] if self.cfg.allow_control else []),
+                                 *self._bus_args(endpoint, "ground")),
+                      token=None, ready=_ready_word)
+            host, port = parse_endpoint(self.cfg.foxglove)
+            self.say(f"Foxglove: open ws://{host}:{port}"
+                     f"{' (controls allowed)' if self.cfg.allow_control else ''}")
         urls = dict(self.cfg.mavlink)
         if self.sitl:
             urls = self._plan_sitl(endpoint)
@@ -849,7 +865,7 @@ class Launch:
         # Agents, bridges and vehicles first (together), then the recorder so it keeps
         # every last message, then the router; the launcher's session closes last.
         # The SITL instances go after their bridges (ArduCopter stops on SIGTERM).
-        order = (("agent", "bridge", "vehicles"), ("sitl",), ("recorder",), ("router",))
+        order = (("agent", "bridge", "vehicles", "foxglove"), ("sitl",), ("recorder",), ("router",))
         for groups in order:
             children = [p.child for p in self.procs if p.group in groups]
             # the recorder only drains and writes its summary, but on a loaded machine
@@ -968,6 +984,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--start-gate-timeout", type=float, default=60.0,
                    help="bound on waiting after take-off until every agent's yaw is within "
                         "tolerance and its targets inside s~, s (default 60)")
+    from logs.foxglove_live import add_foxglove_arguments
+
+    add_foxglove_arguments(p, control=True)
     return p
 
 
@@ -988,6 +1007,9 @@ def config_from_args(ns: argparse.Namespace) -> UpConfig:
     mavlink = _parse_mavlink(ns.mavlink, scenario.ids)
     router = ns.router or (not ns.mesh and len(scenario.ids) >= ROUTER_MIN_UAVS)
     sitl_binary, sitl_defaults = _sitl_args(ns, scenario, mavlink)
+    from logs.foxglove_live import check_foxglove_arguments
+
+    check_foxglove_arguments(ns)
     return UpConfig(scenario=ns.scenario, duration_s=ns.duration, speed=ns.speed,
                     out_dir=Path(ns.out) if ns.out else None, record=not ns.no_record,
                     router=router, mesh=ns.mesh, mavlink=mavlink,
@@ -995,7 +1017,9 @@ def config_from_args(ns: argparse.Namespace) -> UpConfig:
                     sitl_binary=sitl_binary, sitl_defaults=sitl_defaults,
                     sitl_heading_deg=ns.sitl_heading,
                     secure=ns.secure, json=ns.json, start_timeout_s=ns.start_timeout,
-                    start_gate_timeout_s=ns.start_gate_timeout)
+                    start_gate_timeout_s=ns.start_gate_timeout,
+                    foxglove=ns.foxglove, allow_control=ns.allow_control,
+                    foxglove_backlog=ns.foxglove_backlog)
 
 
 def _sitl_args(ns: argparse.Namespace, scenario: Any,
