@@ -277,6 +277,7 @@ class Launch:
             hard_m=self.scenario.collision.r_h_m,
         )
         self.stats = RunStats()
+        self.dead_bridges: set[str] = set()  # bridges that exited in flight
         self.flying = False  # between 'start' and 'land': link breaks count
         self.failures: list[str] = []
         self.bus: Any = None
@@ -511,9 +512,23 @@ class Launch:
                 raise p.child.failure(f"{what} within {timeout_s:.0f} s{extra}")
 
     def check_children(self) -> None:
+        """Raise for a child that exited, except a bridge in flight (see below)."""
         for p in self.procs:
-            if p.child.proc is not None and not p.child.running():
-                raise p.child.failure("exited unexpectedly")
+            if p.child.proc is None or p.child.running():
+                continue
+            if p.group == "bridge" and self.flying:
+                # Its autopilot stops by itself (GUID_TIMEOUT, PX4's offboard loss), its
+                # agent holds ("own bridge gone") and the agents sensing it hold with it:
+                # the swarm stays safe in the air, so the flight is not cut short.
+                name = p.child.name
+                if name not in self.dead_bridges:
+                    self.dead_bridges.add(name)
+                    self.failures.append(f"{name} exited in flight (code "
+                                         f"{p.child.proc.returncode}); its agent holds, its "
+                                         "autopilot holds position on its own timeout")
+                    self.say(f"[bold red]{name} exited in flight[/]: the swarm holds")
+                continue
+            raise p.child.failure("exited unexpectedly")
 
     def _heights(self) -> dict[str, tuple[bool, float | None]]:
         out: dict[str, tuple[bool, float | None]] = {}
@@ -564,8 +579,12 @@ class Launch:
             self.pump(0.05)
             heights = self._heights()
             flying = [a for a in self.ids if a in heights and heights[a][0]
-                      and (heights[a][1] is None or heights[a][1] > LANDED_M)]
+                      and (heights[a][1] is None or heights[a][1] > LANDED_M)
+                      and f"bridge-{a}" not in self.dead_bridges]
             if not flying:
+                for name in sorted(self.dead_bridges):
+                    self.say(f"[bold red]{name.removeprefix('bridge-')} was not landed[/]: its "
+                             "bridge is gone; land it from the RC or a ground station")
                 return True
             # a one-shot put can be lost on a fresh zenoh route: repeat until it shows
             if time.monotonic() >= resend:

@@ -109,11 +109,16 @@ def test_bridge_killed_mid_flight_the_copter_stops_and_the_swarm_holds(tmp_path:
             obs.close()
         if up.poll() is None:
             os.killpg(up.pid, signal.SIGINT)
-            up.wait(120)
+            try:
+                up.communicate(timeout=200)
+            except subprocess.TimeoutExpired:
+                os.killpg(up.pid, signal.SIGKILL)
+                up.communicate()
     import json
 
     verdict = json.loads([ln for ln in out.decode().splitlines() if ln.strip()][-1])
-    assert verdict["exit_code"] == 1 and any("bridge-uav2" in f for f in verdict["failures"])
+    assert verdict["exit_code"] == 1
+    assert any(f.startswith("bridge-uav2 exited in flight") for f in verdict["failures"])
     assert verdict["links_held"] is True, verdict["min_margin_m"]  # holding broke nothing
     # ArduCopter's GUID_TIMEOUT (3 s) stopped it: its true position (the simulated tag
     # from SITL's ground truth) at rest from 5 s after the kill until the land control
