@@ -24,7 +24,8 @@ needs_sitl = pytest.mark.skipif(
     not (BIN and os.access(BIN, os.X_OK)),
     reason="set SWARM_SITL_ARDUCOPTER to an ArduCopter SITL binary (ArduPilot's "
            "./waf configure --board sitl && ./waf copter)")
-SITL_MARKS = [pytest.mark.sitl, pytest.mark.integration, pytest.mark.slow, needs_sitl]
+SITL_MARKS = [pytest.mark.sitl, pytest.mark.integration, pytest.mark.slow, needs_sitl,
+              pytest.mark.timeout(900)]  # boot, EKF, take-off, 90 s, landing, report
 #: keys whose messages may not be lost (reliable, blocking congestion control)
 MUST_NOT_LOSE = ("cmd", "pose", "uwb", "ctl")
 

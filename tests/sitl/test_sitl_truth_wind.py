@@ -21,7 +21,7 @@ import pytest
 
 BIN = os.environ.get("SWARM_SITL_ARDUCOPTER", "")
 pytestmark = [
-    pytest.mark.sitl, pytest.mark.integration, pytest.mark.slow,
+    pytest.mark.sitl, pytest.mark.integration, pytest.mark.slow, pytest.mark.timeout(900),
     pytest.mark.skipif(not BIN or (not shutil.which(BIN) and not Path(BIN).is_file()),
                        reason="set SWARM_SITL_ARDUCOPTER to an ArduCopter SITL binary"),
 ]
