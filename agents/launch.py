@@ -277,7 +277,7 @@ class Launch:
             hard_m=self.scenario.collision.r_h_m,
         )
         self.stats = RunStats()
-        self.dead_bridges: set[str] = set()  # bridges that exited in flight
+        self.dead_in_flight: set[str] = set()  # bridges and agents that exited in flight
         self.flying = False  # between 'start' and 'land': link breaks count
         self.failures: list[str] = []
         self.bus: Any = None
@@ -516,16 +516,20 @@ class Launch:
         for p in self.procs:
             if p.child.proc is None or p.child.running():
                 continue
-            if p.group == "bridge" and self.flying:
-                # Its autopilot stops by itself (GUID_TIMEOUT, PX4's offboard loss), its
-                # agent holds ("own bridge gone") and the agents sensing it hold with it:
-                # the swarm stays safe in the air, so the flight is not cut short.
+            if p.group in ("bridge", "agent") and self.flying:
+                # The swarm stays safe in the air without it, so the flight is not cut
+                # short: a dead bridge's autopilot stops by itself (GUID_TIMEOUT, PX4's
+                # offboard loss) and its agent holds ("own bridge gone"); a dead agent's
+                # bridge zeroes the velocity, then takes its failsafe action; either way
+                # the agents sensing that UAV hold with it (an operator may restart it).
                 name = p.child.name
-                if name not in self.dead_bridges:
-                    self.dead_bridges.add(name)
+                if name not in self.dead_in_flight:
+                    self.dead_in_flight.add(name)
+                    what = ("its agent holds, its autopilot holds position on its own timeout"
+                            if p.group == "bridge" else
+                            "its bridge holds, then lands it; the agents sensing it hold")
                     self.failures.append(f"{name} exited in flight (code "
-                                         f"{p.child.proc.returncode}); its agent holds, its "
-                                         "autopilot holds position on its own timeout")
+                                         f"{p.child.proc.returncode}); {what}")
                     self.say(f"[bold red]{name} exited in flight[/]: the swarm holds")
                 continue
             raise p.child.failure("exited unexpectedly")
@@ -580,9 +584,9 @@ class Launch:
             heights = self._heights()
             flying = [a for a in self.ids if a in heights and heights[a][0]
                       and (heights[a][1] is None or heights[a][1] > LANDED_M)
-                      and f"bridge-{a}" not in self.dead_bridges]
+                      and f"bridge-{a}" not in self.dead_in_flight]
             if not flying:
-                for name in sorted(self.dead_bridges):
+                for name in sorted(n for n in self.dead_in_flight if n.startswith("bridge-")):
                     self.say(f"[bold red]{name.removeprefix('bridge-')} was not landed[/]: its "
                              "bridge is gone; land it from the RC or a ground station")
                 return True

@@ -242,3 +242,67 @@ def _try_connect(mavutil, url: str):
         return mavutil.mavlink_connection(url, source_system=250, autoreconnect=False)
     except OSError:
         return None
+
+
+def test_agent_killed_and_restarted_mid_flight_the_swarm_holds(tmp_path: Path) -> None:
+    """SIGKILL uav2's agent in flight and start it again with the same command line: its
+    bridge zeroes the velocity at once (and lands the copter if no agent speaks for its
+    failsafe time), the agents that sense uav2 hold naming it, the restarted agent comes
+    back idle (a new process waits for a start) and its watchers keep holding; no link
+    breaks."""
+    run = tmp_path / "run"
+    console = tmp_path / "console.log"
+    argv = swarm_argv("up", "paper", "--autopilot", "arducopter-sitl", "--sitl-binary", BIN,
+                      "--position-source", "mavlink", "--duration", "40", "--json",
+                      "--out", str(run))
+    with open(console, "wb") as err:
+        up = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=err, start_new_session=True)
+    obs = None
+    again: subprocess.Popen[bytes] | None = None
+    try:
+        _wait("the start", lambda: "sent start" in console.read_text(errors="replace"), 400, 1.0)
+        agent = _child_argv(run, "agent-uav2")
+        assert agent is not None
+        obs = _Observer(agent[agent.index("--connect") + 1], "paper")
+        _wait("every agent tracking", lambda: len(obs.status) == 4 and all(
+            s.mode == "track" for s in obs.status.values()), 30)
+        time.sleep(6.0)
+        pid = _pid_of(agent)
+        assert pid is not None
+        os.kill(pid, signal.SIGKILL)
+        # uav3 is sensed by uav2: it holds while uav2 is silent, and uav4 holds with it
+        for who in ("uav3", "uav4"):
+            _wait(f"{who} holding", lambda w=who: obs.status[w].mode == "hold", 10)
+        assert "uav2" in obs.status["uav3"].hold_reason
+        with open(tmp_path / "agent-uav2.again.log", "wb") as log:
+            again = subprocess.Popen(agent, stdout=log, stderr=subprocess.STDOUT,
+                                     start_new_session=True)
+        t_again_ns = time.time_ns()
+        _wait("the restarted uav2 reporting", lambda: obs.status["uav2"].t_ns > t_again_ns, 30)
+        _wait("the restarted uav2 idle", lambda: obs.status["uav2"].mode == "idle", 10)
+        time.sleep(2.0)
+        assert obs.status["uav3"].mode == "hold" and "uav2" in obs.status["uav3"].hold_reason
+        out, _ = up.communicate(timeout=300)
+    finally:
+        if obs is not None:
+            obs.close()
+        if again is not None and again.poll() is None:
+            os.killpg(again.pid, signal.SIGINT)
+            try:
+                again.wait(15)
+            except subprocess.TimeoutExpired:
+                os.killpg(again.pid, signal.SIGKILL)
+                again.wait(5)
+        if up.poll() is None:
+            os.killpg(up.pid, signal.SIGINT)
+            try:
+                up.communicate(timeout=200)
+            except subprocess.TimeoutExpired:
+                os.killpg(up.pid, signal.SIGKILL)
+                up.communicate()
+    import json
+
+    verdict = json.loads([ln for ln in out.decode().splitlines() if ln.strip()][-1])
+    assert verdict["links_held"] is True, verdict["min_margin_m"]  # holding broke nothing
+    assert any("agent-uav2" in f for f in verdict["failures"]), verdict["failures"]
+    no_process_left(run)
