@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import json
 import os
+import signal
+import socket
 import subprocess
 import sys
 import time
@@ -122,3 +124,36 @@ def yaw_errors_in_flight_deg(mcap: Path) -> list[float]:
             if lo <= tt <= hi:
                 out.append(abs(math.degrees(math.remainder(y - want, math.tau))))
     return out
+
+
+def free_instances(n: int, first: int) -> list[int]:
+    """n SITL instance numbers >= first whose TCP ports (5760/5762/5763 + 10 N) and
+    simulator port (5501 + 10 N) are free now."""
+    out: list[int] = []
+    for inst in range(first, first + 200):
+        ok = True
+        for port in (5760 + 10 * inst, 5762 + 10 * inst, 5763 + 10 * inst, 5501 + 10 * inst):
+            with socket.socket() as s:
+                try:
+                    s.bind(("127.0.0.1", port))
+                except OSError:
+                    ok = False
+        if ok:
+            out.append(inst)
+            if len(out) == n:
+                return out
+    raise AssertionError(f"no {n} free SITL instance numbers from {first}")
+
+
+def stop_group(proc: subprocess.Popen[bytes], *, sig: int = signal.SIGINT,
+               timeout_s: float = 200.0) -> None:
+    """Stop a process started with start_new_session: ``sig`` to its group, SIGKILL after
+    ``timeout_s``; its output pipes are drained."""
+    if proc.poll() is not None:
+        return
+    os.killpg(proc.pid, sig)
+    try:
+        proc.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()

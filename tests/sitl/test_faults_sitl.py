@@ -13,7 +13,6 @@ from __future__ import annotations
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -21,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _sitl import BIN, SITL_MARKS, no_process_left, swarm_argv
+from _sitl import BIN, SITL_MARKS, free_instances, no_process_left, stop_group, swarm_argv
 
 pytestmark = SITL_MARKS
 
@@ -107,13 +106,7 @@ def test_bridge_killed_mid_flight_the_copter_stops_and_the_swarm_holds(tmp_path:
     finally:
         if obs is not None:
             obs.close()
-        if up.poll() is None:
-            os.killpg(up.pid, signal.SIGINT)
-            try:
-                up.communicate(timeout=200)
-            except subprocess.TimeoutExpired:
-                os.killpg(up.pid, signal.SIGKILL)
-                up.communicate()
+        stop_group(up)
     import json
 
     verdict = json.loads([ln for ln in out.decode().splitlines() if ln.strip()][-1])
@@ -136,20 +129,6 @@ def test_bridge_killed_mid_flight_the_copter_stops_and_the_swarm_holds(tmp_path:
     no_process_left(run)
 
 
-def _free_instance(first: int = 60) -> int:
-    for inst in range(first, first + 100):
-        ok = True
-        for port in (5760 + 10 * inst, 5762 + 10 * inst, 5763 + 10 * inst, 5501 + 10 * inst):
-            with socket.socket() as s:
-                try:
-                    s.bind(("127.0.0.1", port))
-                except OSError:
-                    ok = False
-        if ok:
-            return inst
-    raise AssertionError("no free SITL instance")
-
-
 def test_signing_provisioned_sitl_flies_the_signed_bridge_and_refuses_unsigned(
         tmp_path: Path) -> None:
     from pymavlink import mavutil
@@ -157,7 +136,7 @@ def test_signing_provisioned_sitl_flies_the_signed_bridge_and_refuses_unsigned(
     key = os.urandom(32)
     key_file = tmp_path / "signing.key"
     key_file.write_bytes(key)
-    inst = _free_instance()
+    inst = free_instances(1, 60)[0]
     home = tmp_path / "sitl"
     home.mkdir()
     defaults = Path(BIN).with_name("copter.parm")
@@ -286,20 +265,9 @@ def test_agent_killed_and_restarted_mid_flight_the_swarm_holds(tmp_path: Path) -
     finally:
         if obs is not None:
             obs.close()
-        if again is not None and again.poll() is None:
-            os.killpg(again.pid, signal.SIGINT)
-            try:
-                again.wait(15)
-            except subprocess.TimeoutExpired:
-                os.killpg(again.pid, signal.SIGKILL)
-                again.wait(5)
-        if up.poll() is None:
-            os.killpg(up.pid, signal.SIGINT)
-            try:
-                up.communicate(timeout=200)
-            except subprocess.TimeoutExpired:
-                os.killpg(up.pid, signal.SIGKILL)
-                up.communicate()
+        if again is not None:
+            stop_group(again, timeout_s=15.0)
+        stop_group(up)
     import json
 
     verdict = json.loads([ln for ln in out.decode().splitlines() if ln.strip()][-1])

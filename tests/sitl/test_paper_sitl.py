@@ -12,7 +12,6 @@ copters, 90 s, the verdict from the report of the recording.
 from __future__ import annotations
 
 import math
-import socket
 import subprocess
 from pathlib import Path
 
@@ -20,6 +19,7 @@ from _sitl import (
     BIN,
     SITL_MARKS,
     assert_flight_ok,
+    free_instances,
     no_process_left,
     run_up,
     yaw_errors_in_flight_deg,
@@ -56,25 +56,6 @@ def test_paper_outdoor_on_sitl_in_10_mph_wind_holds_every_link(tmp_path: Path) -
     _sitl_up(tmp_path, "paper-outdoor")
 
 
-def _free_instances(n: int, first: int = 30) -> list[int]:
-    """n SITL instance numbers >= first whose TCP ports (5760/5762/5763 + 10 N) are free."""
-    out: list[int] = []
-    inst = first
-    while len(out) < n and inst < first + 200:
-        ok = True
-        for port in (5760 + 10 * inst, 5762 + 10 * inst, 5763 + 10 * inst, 5501 + 10 * inst):
-            with socket.socket() as s:
-                try:
-                    s.bind(("127.0.0.1", port))
-                except OSError:
-                    ok = False
-        if ok:
-            out.append(inst)
-        inst += 1
-    assert len(out) == n, "no free SITL instance numbers"
-    return out
-
-
 def test_external_sitl_facing_north_waits_for_the_turn_then_holds(tmp_path: Path) -> None:
     """The issue's first flight: homes at the start positions, heading 0 (north)."""
     sc = load_scenario("paper")
@@ -83,7 +64,7 @@ def test_external_sitl_facing_north_waits_for_the_turn_then_holds(tmp_path: Path
     procs: list[subprocess.Popen[bytes]] = []
     urls = []
     try:
-        for k, (agent, inst) in enumerate(zip(sc.agents, _free_instances(sc.n), strict=True)):
+        for k, (agent, inst) in enumerate(zip(sc.agents, free_instances(sc.n, 30), strict=True)):
             lat, lon, alt = enu_to_geodetic((*agent.start_pos_m, 0.0), origin)
             home = tmp_path / "sitl" / agent.id
             home.mkdir(parents=True)
