@@ -80,13 +80,27 @@ def _proc_entries() -> list[tuple[int, str, str]]:
     return out
 
 
+def _run_endpoints(run_dir: Path) -> set[str]:
+    """The bus endpoints the run's children connected to (their logs' first line is the
+    argv): a bridge's argv names no run directory, but its endpoint is the run's own."""
+    out = set()
+    for log in (run_dir / "logs").glob("*.log"):
+        words = log.read_text(errors="replace").split("\n", 1)[0].split()
+        if words[:1] == ["$"] and "--connect" in words[:-1]:
+            out.add(words[words.index("--connect") + 1])
+    return out
+
+
 def no_process_left(run_dir: Path, timeout_s: float = 10.0) -> None:
-    """No arducopter or swarm process with ``run_dir`` in its cwd or argv (bounded wait)."""
+    """No arducopter or swarm process of the run (``run_dir`` in its cwd or argv, or the
+    run's bus endpoint in its argv) is left (bounded wait)."""
     run = str(run_dir)
+    marks = [*_run_endpoints(run_dir)]
     deadline = time.monotonic() + timeout_s
     while True:
         left = [(pid, cmd) for pid, cmd, cwd in _proc_entries()
-                if ("arducopter" in cmd or "swarm.cli" in cmd) and (run in cwd or run in cmd)]
+                if ("arducopter" in cmd or "swarm.cli" in cmd)
+                and (run in cwd or run in cmd or any(f"{m} " in f"{cmd} " for m in marks))]
         if not left:
             return
         if time.monotonic() > deadline:
