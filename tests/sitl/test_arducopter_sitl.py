@@ -38,12 +38,18 @@ def test_sitl_takeoff_and_velocity_leg(tmp_path: Path, zenoh_endpoint: str) -> N
     from swarm.messages import VehicleState, VelocityCmd
 
     sc = load_scenario("paper")
-    instance = 7
+    from _sitl import free_instances
+
+    instance = free_instances(1, 20)[0]  # clear of swarm up's leased instances (0-19)
     home = f"{sc.origin.lat_deg},{sc.origin.lon_deg},{sc.origin.alt_m},0"
     args = [BIN, "--model", "+", "--speedup", "1", "--instance", str(instance), "--home", home]
-    defaults = os.environ.get("SWARM_SITL_DEFAULTS")
-    if defaults:
-        args += ["--defaults", defaults]
+    # ArduPilot's autotest defaults (copter.parm beside the binary, or SWARM_SITL_DEFAULTS):
+    # without them the SITL refuses to arm ("Check frame class and type")
+    from bridges.sitl import resolve_defaults
+
+    defaults = resolve_defaults(Path(BIN), os.environ.get("SWARM_SITL_DEFAULTS"))
+    if defaults is not None:
+        args += ["--defaults", str(defaults)]
     log = open(tmp_path / "sitl.log", "wb")  # noqa: SIM115
     sitl = subprocess.Popen(args, cwd=tmp_path, stdout=log, stderr=subprocess.STDOUT,
                             start_new_session=True)
