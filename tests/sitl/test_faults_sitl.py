@@ -156,7 +156,9 @@ def test_signing_provisioned_sitl_flies_the_signed_bridge_and_refuses_unsigned(
             bridge = subprocess.Popen(
                 [sys.executable, "-m", "swarm.cli", "bridge", "mavlink", "--id", "uav1",
                  "--mavlink", f"tcp:127.0.0.1:{5760 + 10 * inst}", "--arm", "--takeoff", "3",
-                 "--signing-key", str(key_file), "--no-multicast", "-v"],
+                 "--signing-key", str(key_file), "--no-multicast", "-v",
+                 # no agent here: keep the bridge's own LAND failsafe out of the check
+                 "--failsafe-timeout", "600"],
                 stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
         procs.append(bridge)
         # provision the key over SERIAL1 (as a GCS does once); from then on SITL signs what it

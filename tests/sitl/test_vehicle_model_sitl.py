@@ -76,7 +76,7 @@ def test_swarm_vehicles_respond_like_arducopter_sitl(tmp_path: Path) -> None:
                                       daemon=True)
         sim_thread.start()  # the simulated copter flies while SITL boots
         with vr.sitl(BIN, instance=INSTANCE, workdir=tmp_path / "sitl",
-                     defaults=os.environ.get("SWARM_SITL_DEFAULTS")) as url:
+                     defaults=_defaults()) as url:
             rec_sitl = vr.fly(url, seq, boot_timeout_s=120.0, log=lambda s: None)
         sim_thread.join(timeout=90)
         assert not sim_thread.is_alive(), "the simulated flight did not end"
@@ -110,3 +110,12 @@ def test_swarm_vehicles_respond_like_arducopter_sitl(tmp_path: Path) -> None:
     (fa,), (fb,) = vr.freq_metrics(sitl), vr.freq_metrics(simr)
     assert abs(fa.phase_rad - fb.phase_rad) <= PHASE_TOL_RAD, (fa, fb)
     assert abs(fa.gain - fb.gain) <= GAIN_TOL, (fa, fb)
+
+
+def _defaults() -> str | None:
+    """ArduPilot's copter.parm beside the binary, or SWARM_SITL_DEFAULTS: without the
+    autotest defaults the SITL refuses to arm ("Check frame class and type")."""
+    from bridges.sitl import resolve_defaults
+
+    found = resolve_defaults(Path(BIN), os.environ.get("SWARM_SITL_DEFAULTS"))
+    return None if found is None else str(found)
