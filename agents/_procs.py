@@ -18,13 +18,15 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import IO
 
+from swarm.errors import SwarmError
+
 __all__ = ["Child", "ChildError", "stop_all", "swarm_argv"]
 
 #: Poll period of the bounded waits below, s (a wait on a condition, never a fixed delay).
 _POLL_S = 0.05
 
 
-class ChildError(RuntimeError):
+class ChildError(SwarmError, RuntimeError):
     """A child did not start, exited early, or failed; the message names it and quotes the
     last lines of its log."""
 

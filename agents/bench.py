@@ -147,10 +147,9 @@ class _Proc:
 def _echo_main(endpoint: str) -> int:
     """The raw floor's peer: republish every ping, adding our arrival time (mono ns)."""
     from swarm.bus import Bus, BusOptions
+    from swarm.process import stop_event_on_signals
 
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    stop = stop_event_on_signals()
     with Bus.open(BusOptions(connect=(endpoint,))) as bus:
         pub = bus.publisher(_PONG, reliable=True, express=True)
 

@@ -57,6 +57,7 @@ from typing import Any, Final
 
 from agents._procs import Child, ChildError, stop_all, swarm_argv
 from agents.monitor import MonitorModel
+from swarm.errors import SwarmError
 
 __all__ = ["LaunchError", "UpConfig", "main", "run_up"]
 
@@ -117,7 +118,7 @@ def vehicle_tick_hz(speed: float) -> float:
     return min(VEHICLE_TICK_MAX_HZ, VEHICLE_TICK_HZ * speed)
 
 
-class LaunchError(RuntimeError):
+class LaunchError(SwarmError, RuntimeError):
     """The swarm could not be brought up or flown; the message says which process/step."""
 
 

@@ -34,6 +34,7 @@ from typing import Any, Final
 
 from swarm import keys, messages
 from swarm.messages import AgentStatus, Control, LinkStatus, Pose, Uwb, VehicleState, VelocityCmd
+from swarm.process import catch_stop_signals
 
 __all__ = [
     "Alarm",
@@ -804,15 +805,13 @@ def _serve_foxglove(ns: argparse.Namespace, swarm: str, endpoint: tuple[str, int
 
 def _run_headless(model: MonitorModel, feed: _Feed, stop: threading.Event) -> int:
     """No terminal but a Foxglove view: keep the model fed until SIGINT/SIGTERM."""
-    import signal
 
-    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    restore = catch_stop_signals(stop)
     try:
         while not stop.is_set():
             feed.drain(model, timeout_s=0.2)
     finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
+        restore()
     return 0
 
 

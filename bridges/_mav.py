@@ -28,6 +28,8 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
+from swarm.errors import SwarmError
+
 __all__ = [
     "COPTER_MODES",
     "EKF_READY_FLAGS",
@@ -294,7 +296,7 @@ def enu_to_geodetic(
 
 
 # ---------------------------------------------------------------- signing
-class SigningKeyError(ValueError):
+class SigningKeyError(SwarmError, ValueError):
     """A MAVLink 2 signing key file is missing, unreadable or not 32 bytes."""
 
 

@@ -56,7 +56,6 @@ import logging
 import math
 import queue
 import select
-import signal
 import sys
 import threading
 import time
@@ -86,6 +85,8 @@ from bridges._mav import (
     yaw_ned_to_enu,
 )
 from swarm.clock import OffsetEstimator
+from swarm.errors import SwarmError
+from swarm.process import add_log_options, setup_logging, stop_event_on_signals
 
 log = logging.getLogger("swarm.bridge.mavlink")
 
@@ -114,7 +115,7 @@ def _finite(kind: str, values: tuple[float, ...]) -> tuple[float, ...]:
         raise ValueError(f"{kind}: non-finite field in {values}")
     return values
 
-class BridgeError(RuntimeError):
+class BridgeError(SwarmError, RuntimeError):
     """The bridge cannot go on (no heartbeat, EKF never ready, take-off not reached)."""
 
 
@@ -780,7 +781,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="simulated vehicles' time factor: shortens the bound on waiting for "
                         "the EKF; the stream and the watchdog stay wall-clock")
     p.add_argument("--source-system", type=int, default=255, help="our MAVLink system id")
-    p.add_argument("-v", "--verbose", action="store_true")
+    add_log_options(p)
     add_bus_arguments(p)
     return p
 
@@ -788,9 +789,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """``swarm bridge mavlink``: run until SIGINT/SIGTERM; exit 1 on a fatal MAVLink error."""
     args = build_parser().parse_args(argv)
-    from swarm.cli import setup_logging
 
-    setup_logging(args.verbose)
+    setup_logging(args)
     from swarm.bus import Bus, BusError, options_from_args
     from swarm.config import ConfigError, load_scenario
     from swarm.keys import agent_key, alive_key, ctl_key
@@ -816,13 +816,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ConfigError, SigningKeyError, KeyError, ValueError) as err:
         print(f"{prog}: {err}", file=sys.stderr)
         return 2
-    stop = threading.Event()
-
-    def _on_signal(signum: int, frame: Any) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGINT, _on_signal)
-    signal.signal(signal.SIGTERM, _on_signal)
+    stop = stop_event_on_signals()
     try:
         bus = Bus.open(opts)
     except BusError as err:

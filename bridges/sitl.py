@@ -64,6 +64,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any, Final
 
+from swarm.errors import SwarmError
+from swarm.process import add_log_options, setup_logging, stop_event_on_signals
+
 __all__ = [
     "DEFAULTS_NAME",
     "MAX_INSTANCES",
@@ -104,7 +107,7 @@ _UDP_PORTS: Final[tuple[int, ...]] = (5500, 5501, 5502, 5503, 5504, 5505)
 READY_WORDS: Final[tuple[str, ...]] = ("Waiting for connection", "SERIAL0 on TCP port")
 
 
-class SitlError(ValueError):
+class SitlError(SwarmError, ValueError):
     """Bad SITL set-up (binary, defaults file, heading, instances); names what is wrong."""
 
 
@@ -895,16 +898,15 @@ def _links_cli(prog: str, description: str, argv: Sequence[str] | None, *,
     p.add_argument("--connect-timeout", type=float, default=120.0,
                    help="bound for every link to come up, s (default %(default)s)")
     p.add_argument("--seed", type=int, default=None, help="random seed (default: scenario)")
-    p.add_argument("-v", "--verbose", action="store_true")
+    add_log_options(p)
     if bus:
         from swarm.bus import add_bus_arguments
 
         add_bus_arguments(p)
     args = p.parse_args(argv)
-    from swarm.cli import setup_logging
     from swarm.config import load_scenario
 
-    setup_logging(args.verbose)
+    setup_logging(args)
     try:  # ConfigError and SitlError are ValueErrors
         scenario = load_scenario(args.scenario)
         try:
@@ -934,19 +936,11 @@ def _serve(prog: str, *, opts: Any, make: Any, ready_text: str, timeout_s: float
     run it until SIGINT/SIGTERM and print its stats as one JSON line (under ``key``).
     Exit 1 when a link does not come up or the bus cannot open."""
     import json
-    import signal
     import sys
-    import threading
 
     from swarm.bus import Bus, BusError
 
-    stop = threading.Event()
-
-    def _on_signal(signum: int, frame: Any) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGINT, _on_signal)
-    signal.signal(signal.SIGTERM, _on_signal)
+    stop = stop_event_on_signals()
     try:
         bus = Bus.open(opts) if opts is not None else None
     except BusError as err:

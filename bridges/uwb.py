@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import logging
 import math
-import signal
 import sys
 import threading
 import time
@@ -36,12 +35,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from swarm.errors import SwarmError
+from swarm.process import add_log_options, setup_logging, stop_event_on_signals
+
 log = logging.getLogger("swarm.bridge.uwb")
 
 __all__ = ["AnchorTransform", "PozyxError", "PozyxTag", "load_transform", "main"]
 
 
-class PozyxError(RuntimeError):
+class PozyxError(SwarmError, RuntimeError):
     """The Pozyx device cannot be used (missing library, port, or a non-Pozyx device)."""
 
 
@@ -202,12 +204,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--anchors", metavar="FILE", help="TOML with the anchor-frame -> ENU transform")
     p.add_argument("--rate", type=float, default=10.0, help="positioning rate, Hz")
     p.add_argument("--scenario", default="paper", help="scenario name or TOML (for the swarm id)")
-    p.add_argument("-v", "--verbose", action="store_true")
+    add_log_options(p)
     add_bus_arguments(p)
     args = p.parse_args(argv)
-    from swarm.cli import setup_logging
 
-    setup_logging(args.verbose)
+    setup_logging(args)
     from swarm.config import ConfigError, load_scenario
     from swarm.keys import agent_key
 
@@ -221,9 +222,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ConfigError, KeyError, ValueError) as err:
         print(f"swarm bridge uwb: {err}", file=sys.stderr)
         return 2
-    stop = threading.Event()
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    stop = stop_event_on_signals()
     try:
         bus = Bus.open(opts)
     except BusError as err:

@@ -57,7 +57,6 @@ import json
 import logging
 import math
 import selectors
-import signal
 import socket
 import struct
 import sys
@@ -90,6 +89,7 @@ from bridges._mav import (
     yaw_enu_to_ned,
     yaw_ned_to_enu,
 )
+from swarm.process import add_log_options, setup_logging, stop_event_on_signals
 
 log = logging.getLogger("swarm.vehicles")
 
@@ -890,7 +890,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-uwb", action="store_true",
                    help="do not publish uwb samples (no zenoh session)")
     p.add_argument("--seed", type=int, default=None, help="noise/wind seed (default: scenario)")
-    p.add_argument("-v", "--verbose", action="store_true")
+    add_log_options(p)
     try:
         from swarm.bus import add_bus_arguments
     except ImportError:  # the wire layer is optional for --no-uwb
@@ -903,9 +903,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """``swarm vehicles``: run the simulated fleet until SIGINT/SIGTERM."""
     args = build_parser().parse_args(argv)
-    from swarm.cli import setup_logging
 
-    setup_logging(args.verbose)
+    setup_logging(args)
     from swarm.config import ConfigError, load_scenario
 
     try:
@@ -916,13 +915,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ConfigError, ValueError, OSError) as err:
         print(f"swarm vehicles: {err}", file=sys.stderr)
         return 2
-    stop = threading.Event()
-
-    def _on_signal(signum: int, frame: Any) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGINT, _on_signal)
-    signal.signal(signal.SIGTERM, _on_signal)
+    stop = stop_event_on_signals()
     trace = open(args.trace, "w", buffering=1, encoding="utf-8") if args.trace else None  # noqa: SIM115
     bus = None
     try:

@@ -48,6 +48,8 @@ from mcap.records import (
     SummaryOffset,
 )
 
+from swarm.errors import SwarmError
+
 __all__ = [
     "MAGIC",
     "ChannelInfo",
@@ -71,7 +73,7 @@ _U64: Final = struct.Struct("<Q")
 _SEQ_MASK: Final[int] = 0xFFFFFFFF  # MCAP sequence is u32; sender seq wraps modulo 2**32
 
 
-class McapFormatError(ValueError):
+class McapFormatError(SwarmError, ValueError):
     """An MCAP file is not readable as written: ``str(err)`` names the file, offset and reason."""
 
     def __init__(self, path: str | os.PathLike[str], reason: str) -> None:

@@ -59,6 +59,8 @@ import msgspec
 from logs import foxglove as fg
 from swarm import keys as _keys
 from swarm import messages as _msgs
+from swarm.errors import SwarmError
+from swarm.process import catch_stop_signals
 
 __all__ = [
     "CONTROL_SERVICE",
@@ -170,7 +172,7 @@ def check_foxglove_arguments(ns: argparse.Namespace) -> tuple[str, int] | None:
 
 
 # ------------------------------------------------------------------------- controls
-class ControlRequestError(ValueError):
+class ControlRequestError(SwarmError, ValueError):
     """A control request that is not ``{"action": <one of the actions>, "target": <id|*>}``."""
 
 
@@ -983,7 +985,6 @@ def serve_main(argv: Sequence[str] | None = None) -> int:
 
     The process ``swarm up --foxglove`` starts: serves the bus until SIGINT/SIGTERM.
     """
-    import signal
     import sys
 
     from swarm import bus as _bus
@@ -1018,7 +1019,7 @@ def serve_main(argv: Sequence[str] | None = None) -> int:
         print(f"swarm foxglove serve: {err}", file=sys.stderr)
         return 2
     stop = threading.Event()
-    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    restore = catch_stop_signals(stop)
     try:
         with _bus.Bus.open(opts) as bus:
             live, feed = open_live(bus, swarm=swarm, scenario=scenario, endpoint=endpoint,
@@ -1038,8 +1039,7 @@ def serve_main(argv: Sequence[str] | None = None) -> int:
         print(f"swarm foxglove serve: {err}", file=sys.stderr)
         return 1
     finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
+        restore()
     return exit_process(0, live)
 
 

@@ -35,6 +35,7 @@ from typing import Any
 from logs._mcapio import McapFormatError, RawMessage, Recording, open_recording
 from swarm import keys as _keys
 from swarm import messages as _msgs
+from swarm.process import catch_stop_signals
 
 __all__ = [
     "AgentVerify",
@@ -301,7 +302,6 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``swarm replay FILE [--speed X] [--start S] [--end S] [--topics GLOB] [--verify]``."""
-    import signal
 
     from swarm import bus as _bus
 
@@ -342,8 +342,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"swarm replay: {err}", file=sys.stderr)
             return 2
         stop = threading.Event()
-        previous = {s: signal.signal(s, lambda *_: stop.set())
-                    for s in (signal.SIGINT, signal.SIGTERM)}
+        restore = catch_stop_signals(stop)
         try:
             with _bus.Bus.open(opts) as bus:
                 print(f"ready: replaying {args.file} ({len(select_channels(rec, args.topics))} "
@@ -354,8 +353,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"swarm replay: {err}", file=sys.stderr)
             return 1
         finally:
-            for s, h in previous.items():
-                signal.signal(s, h)
+            restore()
         if args.json:
             print(json.dumps({"sent": stats.sent, "per_key": stats.per_key,
                               "duration_s": stats.duration_s, "max_lag_s": stats.max_lag_s}))
@@ -368,7 +366,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 def _serve_foxglove(rec: Recording, args: argparse.Namespace, speed: float) -> int:
     """``swarm replay FILE --foxglove [HOST:]PORT``: the recording to Foxglove (not zenoh),
     at its timing with Foxglove's playback controls, until SIGINT/SIGTERM."""
-    import signal
 
     from logs import foxglove_live
 
@@ -387,7 +384,7 @@ def _serve_foxglove(rec: Recording, args: argparse.Namespace, speed: float) -> i
         print(f"swarm replay: {err}", file=sys.stderr)
         return 2 if isinstance(err, ValueError) else 1
     stop = threading.Event()
-    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    restore = catch_stop_signals(stop)
     try:
         player = foxglove_live.RecordingPlayer(rec, live, select_channels(rec, args.topics),
                                                speed=foxglove_live.finite_speed(speed))
@@ -398,8 +395,7 @@ def _serve_foxglove(rec: Recording, args: argparse.Namespace, speed: float) -> i
         thread.join(5.0)
     finally:
         live.close()
-        for s, h in previous.items():
-            signal.signal(s, h)
+        restore()
     print(f"swarm replay: {player.sent} messages replayed; {live.status_line()}", flush=True)
     return foxglove_live.exit_process(0, live)
 

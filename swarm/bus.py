@@ -39,20 +39,20 @@ import contextlib
 import json
 import logging
 import re
-import signal
 import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from types import FrameType, TracebackType
+from types import TracebackType
 from typing import Any, Final, Literal, Self
 
 import msgspec
 import zenoh
 
 from swarm import keys as _keys
+from swarm.errors import SwarmError
 from swarm.messages import MessageError, decode, encode
 
 __all__ = [
@@ -91,7 +91,7 @@ _LOG_INTERVAL_S: Final[float] = 1.0
 _JSON: Final = zenoh.Encoding.APPLICATION_JSON
 
 
-class BusError(RuntimeError):
+class BusError(SwarmError, RuntimeError):
     """A zenoh operation failed; the message says which one and zenoh's reason."""
 
 
@@ -703,12 +703,10 @@ def router_main(argv: Sequence[str] | None = None) -> int:
     if not opts.listen:
         opts = replace(opts, listen=(DEFAULT_ROUTER_LISTEN,))
 
+    from swarm.process import catch_stop_signals
+
     stop = threading.Event()
-
-    def on_signal(signum: int, _frame: FrameType | None) -> None:
-        stop.set()
-
-    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    restore = catch_stop_signals(stop)
     try:
         try:
             bus = Bus.open(opts)
@@ -720,6 +718,5 @@ def router_main(argv: Sequence[str] | None = None) -> int:
             while not stop.wait(0.5):
                 pass
     finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        restore()
     return 0

@@ -56,14 +56,6 @@ _GROUPS: dict[str, dict[str, tuple[str, str, str]]] = {
 }
 
 
-def setup_logging(verbose: bool) -> None:
-    """The processes' one log format on stderr: INFO with ``-v``, else WARNING."""
-    import logging
-
-    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING,
-                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
-
-
 def _usage() -> str:
     lines = ["usage: swarm <command> [options]", "", "commands:"]
     for word, (_, _, text) in _COMMANDS.items():

@@ -20,10 +20,12 @@ from __future__ import annotations
 from collections import deque
 from dataclasses import dataclass, field
 
+from swarm.errors import SwarmError
+
 __all__ = ["ClockError", "OffsetEstimator"]
 
 
-class ClockError(ValueError):
+class ClockError(SwarmError, ValueError):
     """Bad estimator parameters or a sample with a non-integer time."""
 
 

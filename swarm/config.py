@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from swarm.errors import SwarmError
 from swarm.keys import validate_id
 from swarm.sim import (
     ARDUCOPTER_KEYS,
@@ -57,7 +58,7 @@ __all__ = [
 ]
 
 
-class ConfigError(ValueError):
+class ConfigError(SwarmError, ValueError):
     """A scenario that cannot be used; the message names file, key and reason."""
 
     def __init__(self, source: str, key: str, reason: str) -> None:

@@ -51,6 +51,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from swarm.errors import SwarmError
+
 __all__ = [
     "AgentController",
     "ControlError",
@@ -81,7 +83,7 @@ __all__ = [
 MAX_LIMITER_DT_S = 0.5
 
 
-class ControlError(ValueError):
+class ControlError(SwarmError, ValueError):
     """Bad input to the control law; the message names the argument and what is wrong."""
 
 

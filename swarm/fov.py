@@ -47,6 +47,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from swarm.errors import SwarmError
+
 __all__ = [
     "CONSTRUCTIONS",
     "FovError",
@@ -77,7 +79,7 @@ _G_GUARD_RAD = 1e-6
 _LENS_MIN_BETA_RAD = math.pi / 3
 
 
-class FovError(ValueError):
+class FovError(SwarmError, ValueError):
     """Bad input to the FOV geometry (shape, range, unsupported dimension)."""
 
 

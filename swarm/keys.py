@@ -29,6 +29,7 @@ from typing import Final
 
 import msgspec
 
+from swarm.errors import SwarmError
 from swarm.messages import ID_PATTERN, AgentStatus, Control, Pose, Uwb, VehicleState, VelocityCmd
 
 __all__ = [
@@ -72,7 +73,7 @@ KINDS: Final[Mapping[str, type[msgspec.Struct]]] = {
 _ID_RE: Final = re.compile(ID_PATTERN)
 
 
-class KeyFormatError(ValueError):
+class KeyFormatError(SwarmError, ValueError):
     """A key (or a part of one) does not follow the fovswarm key layout."""
 
 

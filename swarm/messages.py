@@ -41,6 +41,8 @@ from typing import Annotated, Any, Final, Literal, TypeVar
 
 import msgspec
 
+from swarm.errors import SwarmError
+
 __all__ = [
     "ID_PATTERN",
     "MAX_PAYLOAD",
@@ -96,7 +98,7 @@ Text = Annotated[str, msgspec.Meta(max_length=1024)]
 ControlAction = Literal["start", "hold", "resume", "land", "emergency_stop"]
 
 
-class MessageError(ValueError):
+class MessageError(SwarmError, ValueError):
     """A message failed validation on encode or decode.
 
     ``str(err)`` starts with the field path (``"AgentStatus.links[0].energy: ..."``);

@@ -137,6 +137,7 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec, ed25519
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
+from swarm.errors import SwarmError
 from swarm.keys import PREFIX, ctl_key, swarm_glob, validate_id
 
 if TYPE_CHECKING:
@@ -200,7 +201,7 @@ _ALL_MESSAGES: Final[tuple[str, ...]] = (
 )
 
 
-class SecurityError(ValueError):
+class SecurityError(SwarmError, ValueError):
     """A key set request or a key directory is wrong (the message names what and where)."""
 
 

@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 
 from swarm import control, fov
+from swarm.errors import SwarmError
 
 __all__ = [
     "ARDUCOPTER_KEYS",
@@ -71,7 +72,7 @@ EXACT_MIN_DISTANCE_N = 256
 EVENT_HOLDOFF_S = 1.0
 
 
-class SimError(ValueError):
+class SimError(SwarmError, ValueError):
     """A simulation that cannot be set up; the message names what is wrong."""
 
 

@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from swarm import fov
+from swarm.errors import SwarmError
 from swarm.fov import SectorGeom
 
 __all__ = [
@@ -70,7 +71,7 @@ PSD_TOL = 1e-9
 ENUM_MAX_N = 7
 
 
-class TopologyError(ValueError):
+class TopologyError(SwarmError, ValueError):
     """Bad graph input (shape, index range, self-loop) or an impossible request."""
 
 

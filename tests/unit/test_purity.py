@@ -1,8 +1,8 @@
 """The pure core imports numpy and the standard library only (DESIGN.md, API.md).
 
-swarm/fov.py, control.py, topology.py and sim.py are parsed with ``ast`` (not imported, so a
+swarm/fov.py, control.py, topology.py, sim.py and errors.py are parsed with ``ast`` (not imported, so a
 forbidden import cannot hide behind a failing import). Allowed: ``__future__``, the standard
-library (``sys.stdlib_module_names``), numpy, and these four modules among themselves. Also
+library (``sys.stdlib_module_names``), numpy, and these modules among themselves. Also
 checked: no clocks (``time``), no ``logging``, no ``print`` — time comes in as an argument.
 """
 
@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
-CORE = ("fov", "control", "topology", "sim")
+CORE = ("fov", "control", "topology", "sim", "errors")
 CORE_FILES = tuple(ROOT / "swarm" / f"{name}.py" for name in CORE)
 FORBIDDEN_STDLIB = frozenset({"time", "logging"})
 

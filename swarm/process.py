@@ -1,0 +1,88 @@
+"""What every fovswarm process shares: its log options and its stop on SIGINT/SIGTERM.
+
+Kept apart from :mod:`swarm.cli` so that a library module (an agent, a bridge) can use
+it without importing the command dispatcher.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import logging
+import signal
+import sys
+import threading
+from collections.abc import Callable, Iterator
+from typing import Any
+
+__all__ = [
+    "add_log_options", "catch_stop_signals", "setup_logging", "stop_event_on_signals",
+    "stop_on_signals",
+]
+
+_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
+
+
+def add_log_options(parser: argparse.ArgumentParser) -> None:
+    """Add ``-v/--verbose`` (INFO) and ``--log-level LEVEL`` (wins over ``-v``)."""
+    parser.add_argument("-v", "--verbose", action="store_true", help="log at INFO")
+    parser.add_argument("--log-level", type=str.upper, choices=_LEVELS, default=None,
+                        metavar="LEVEL",
+                        help="log level, one of " + ", ".join(_LEVELS)
+                        + " (default WARNING, INFO with -v)")
+
+
+def setup_logging(ns: argparse.Namespace | bool, *, tag: str = "") -> None:
+    """The processes' one log format on stderr.
+
+    ``ns`` is the parsed namespace of :func:`add_log_options` (or a bare ``verbose``
+    flag); ``tag`` (an agent's id, say) is printed after the logger's name.
+    """
+    if isinstance(ns, bool):
+        verbose, level_name = ns, None
+    else:
+        verbose, level_name = bool(getattr(ns, "verbose", False)), getattr(ns, "log_level", None)
+    level = getattr(logging, level_name) if level_name else (logging.INFO if verbose
+                                                              else logging.WARNING)
+    name = "%(name)s" + (f"[{tag}]" if tag else "")
+    logging.basicConfig(level=level, format=f"%(asctime)s {name} %(levelname)s %(message)s",
+                        stream=sys.stderr)
+
+
+@contextlib.contextmanager
+def stop_on_signals(stop: threading.Event | None = None) -> Iterator[threading.Event]:
+    """Set ``stop`` (a new Event if None) on SIGINT or SIGTERM while the block runs.
+
+    The previous handlers come back when the block ends, so a test that runs a
+    ``main()`` in its own process keeps its own Ctrl-C. Main thread only (Python's rule
+    for ``signal.signal``).
+    """
+    event = stop if stop is not None else threading.Event()
+    restore = catch_stop_signals(event)
+    try:
+        yield event
+    finally:
+        restore()
+
+
+def catch_stop_signals(stop: threading.Event,
+                       on_signal: Callable[[int, Any], None] | None = None) -> Callable[[], None]:
+    """Set ``stop`` (or call ``on_signal(signum, frame)``) on SIGINT or SIGTERM; return
+    the function that puts the previous handlers back."""
+    handler = on_signal if on_signal is not None else (lambda *_: stop.set())
+    previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def restore() -> None:
+        for s, old in previous.items():
+            signal.signal(s, old)
+
+    return restore
+
+
+def stop_event_on_signals() -> threading.Event:
+    """A process entry point's stop: an Event set on SIGINT or SIGTERM, for the rest of
+    the process's life (use :func:`stop_on_signals` where the handlers must come back)."""
+    event = threading.Event()
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, lambda *_: event.set())
+    return event
