@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 
 from swarm.errors import SwarmError
 
-__all__ = ["ClockError", "OffsetEstimator"]
+__all__ = ["ClockError", "OffsetEstimator", "SenderClocks"]
 
 
 class ClockError(SwarmError, ValueError):
@@ -80,3 +80,40 @@ class OffsetEstimator:
         """``t_send_ns`` on our clock (None before the first sample)."""
         off = self.offset_ns
         return None if off is None else t_send_ns + off
+
+
+@dataclass
+class SenderClocks:
+    """One :class:`OffsetEstimator` per sender: when, on our clock, a message was sent.
+
+    An input's age must include the time it waited before it was handled (in a socket
+    buffer, in zenoh's queue, behind a starved callback thread), else a starved receiver
+    steers from old data that looks fresh. ``observe`` returns the send moment of a
+    message on our clock: ``t_send_ns`` + the sender's windowed-minimum offset. It is
+    never later than the message's own handling time ``t_recv_ns`` (the sample itself
+    is in the window), so an age counted from it is never smaller than the age counted
+    from handling; it is larger by the time the message waited beyond the fastest one
+    of the window.
+    """
+
+    window_ns: int = 10_000_000_000
+    buckets: int = 10
+    _est: dict[str, OffsetEstimator] = field(default_factory=dict, repr=False)
+
+    def __post_init__(self) -> None:
+        OffsetEstimator(self.window_ns, self.buckets)  # the same checks, early
+
+    def observe(self, sender: str, t_send_ns: int, t_recv_ns: int) -> int:
+        """Add one message of ``sender``; return its send time on our clock (ns)."""
+        est = self._est.get(sender)
+        if est is None:
+            est = self._est[sender] = OffsetEstimator(self.window_ns, self.buckets)
+        est.add(t_send_ns, t_recv_ns)
+        local = est.to_local(t_send_ns)
+        assert local is not None  # a sample was just added
+        return min(local, t_recv_ns)
+
+    def offset_ns(self, sender: str) -> int | None:
+        """The sender's current offset (ours − its), None before its first message."""
+        est = self._est.get(sender)
+        return None if est is None else est.offset_ns

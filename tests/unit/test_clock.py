@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from swarm.clock import ClockError, OffsetEstimator
+from swarm.clock import ClockError, OffsetEstimator, SenderClocks
 
 MS = 1_000_000
 S = 1_000_000_000
@@ -47,3 +47,33 @@ def test_bad_parameters_are_refused(kw):
 def test_non_integer_times_are_refused():
     with pytest.raises(ClockError, match="int ns"):
         OffsetEstimator().add(1.0, 2)  # type: ignore[arg-type]
+
+
+def test_a_message_that_waited_is_as_old_as_it_is():
+    """A starved receiver handles a backlog late: the wait counts in the age."""
+    clocks = SenderClocks()
+    offset = 5 * S  # the sender's epoch clock vs our monotonic one
+    for k in range(50):  # 20 Hz, 1-3 ms delivery: the offset is learnt
+        t_send = 1_000 * S + k * 50 * MS
+        sent = clocks.observe("uav2", t_send, t_send - offset + (1 + k % 3) * MS)
+        assert sent <= t_send - offset + (1 + k % 3) * MS
+    t_send = 1_000 * S + 50 * 50 * MS
+    handled = t_send - offset + 700 * MS  # waited 0.7 s in a backlog
+    sent = clocks.observe("uav2", t_send, handled)
+    assert handled - sent == 700 * MS - 1 * MS  # the wait, less the fastest delay seen
+    assert clocks.offset_ns("uav2") == -offset + 1 * MS
+    assert clocks.offset_ns("uav3") is None
+
+
+def test_a_first_message_is_as_old_as_its_handling():
+    """With nothing learnt yet the send time is the handling time (never in the future)."""
+    clocks = SenderClocks()
+    assert clocks.observe("uav1", 10 * S, 3 * S) == 3 * S
+    # a faster later message moves the offset; an old stamp is never mapped past handling
+    assert clocks.observe("uav1", 11 * S, 3 * S + 900 * MS) == 3 * S + 900 * MS
+    assert clocks.observe("uav1", 12 * S, 5 * S) == 4 * S + 900 * MS
+
+
+def test_sender_clocks_check_their_parameters():
+    with pytest.raises(ClockError, match="window_ns"):
+        SenderClocks(window_ns=0)
