@@ -36,11 +36,11 @@ _GROUPS: dict[str, dict[str, tuple[str, str, str]]] = {
     },
     "bench": {
         "core": ("swarm.bench", "main", "control-step and batch-simulator speed"),
-        "latency": ("agents.bench", "main", "zenoh floor and uwb->cmd pipeline latency"),
+        "latency": ("agents.bench.latency", "main", "zenoh floor and uwb->cmd pipeline latency"),
         "mavlink": ("bridges.bench", "main", "bridge CPU use and setpoint jitter"),
         "record": ("logs.bench", "main", "recorder and replay throughput"),
-        "scale": ("agents.scale_bench", "main", "swarm up with N UAVs: links, latency, CPU"),
-        "soak": ("agents.soak", "main", "long swarm up: RSS of every process, loss, links"),
+        "scale": ("agents.bench.scale", "main", "swarm up with N UAVs: links, latency, CPU"),
+        "soak": ("agents.bench.soak", "main", "long swarm up: RSS of every process, loss, links"),
     },
     "log": {
         "recover": ("logs.recorder", "recover_main", "make a valid MCAP from a crashed recording"),

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 
-from agents.soak import RssSampler, rss_kib
+from agents.bench.soak import RssSampler, rss_kib
 
 
 def test_rss_of_this_process_and_of_a_gone_one() -> None:

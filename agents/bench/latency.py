@@ -41,7 +41,11 @@ import tempfile
 import threading
 import time
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from swarm.bus import Bus
+    from swarm.config import Scenario
 
 __all__ = ["main", "percentiles"]
 
@@ -189,14 +193,14 @@ class _RawFloor:
 
     _PAD = b"x" * 100  # about the size of an encoded Uwb
 
-    def __init__(self, bus: Any, endpoint: str, *, n_streams: int, rate_hz: float,
+    def __init__(self, bus: Bus, endpoint: str, *, n_streams: int, rate_hz: float,
                  sync: bool) -> None:
         self.n_streams, self.rate_hz, self.sync = n_streams, rate_hz, sync
         self.legs: list[float] = []
         self.rtts: list[float] = []
         self.sent = 0
         self.received = 0
-        self.echo = _Proc([sys.executable, "-m", "agents.bench", "--_echo", endpoint])
+        self.echo = _Proc([sys.executable, "-m", "agents.bench.latency", "--_echo", endpoint])
         bus.subscribe_raw(_PONG, self._on_pong)
         self.pub = bus.publisher(_PING, reliable=True, express=True)
 
@@ -244,7 +248,7 @@ class _RawFloor:
         return out
 
 
-def _trajectory(scenario: Any, t_s: float) -> list[tuple[float, float]]:
+def _trajectory(scenario: Scenario, t_s: float) -> list[tuple[float, float]]:
     """Start formation translated by the leader's cosine displacement at t_s (ENU m)."""
     ref = scenario.reference
     w = 2.0 * math.pi / ref.period_s
@@ -257,7 +261,7 @@ def _trajectory(scenario: Any, t_s: float) -> list[tuple[float, float]]:
 class _Pipeline:
     """Agent processes fed uwb samples; each cmd matched to its sample by src_t_ns."""
 
-    def __init__(self, bus: Any, endpoint: str, scenario: Any, *, scenario_arg: str,
+    def __init__(self, bus: Bus, endpoint: str, scenario: Scenario, *, scenario_arg: str,
                  n_agents: int, rate_hz: float, sync: bool) -> None:
         from swarm import keys
         from swarm.messages import Uwb, VelocityCmd

@@ -1,6 +1,6 @@
 """Scale benchmark for ``swarm up`` (run by hand, not in CI; it prints figures).
 
-``python -m agents.scale_bench --agents 8,16,24 [--duration 60] [--layout grid|line]
+``python -m agents.bench.scale --agents 8,16,24 [--duration 60] [--layout grid|line]
 [--out DIR]`` writes a scenario for each N with ``swarm scenario new --agents N --layout
 L``, runs ``swarm up``
 on it (one agent and one bridge process per UAV, simulated vehicles, recorder) and prints:
@@ -262,7 +262,7 @@ def _line(r: dict[str, Any]) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m agents.scale_bench", description=__doc__)
+    p = argparse.ArgumentParser(prog="python -m agents.bench.scale", description=__doc__)
     p.add_argument("--agents", default="8,16", help="comma-separated swarm sizes")
     p.add_argument("--duration", type=float, default=60.0, help="scenario seconds flown")
     p.add_argument("--out", default="runs/scale", help="where scenarios and runs go")

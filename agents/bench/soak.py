@@ -25,7 +25,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from agents.scale_bench import _children, _role, run_up
+from agents.bench.scale import _children, _role, run_up
 
 MAX_GROWTH = 0.10
 

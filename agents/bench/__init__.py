@@ -1,0 +1,1 @@
+"""The agents' benchmarks (``swarm bench latency|scale|soak``): figures printed, never asserted."""
