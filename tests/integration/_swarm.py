@@ -1,8 +1,8 @@
 """A swarm whose processes a test can kill and restart one by one (fault tests).
 
-It starts the same processes with the same flags as ``swarm up`` (agents/launch.py): the
+It starts the same processes with the same flags as ``swarm up`` (agents/launch/): the
 simulated vehicles, one MAVLink bridge and one agent per UAV, recorders, optionally a
-zenoh router, each a :class:`agents._procs.Child` in its own process group with its log
+zenoh router, each a :class:`agents.launch.supervisor.Child` in its own process group with its log
 file, and watches the bus like the launcher does (an :class:`Observer`), but lets the test
 address every process by name: ``kill("agent-uav4")``, ``restart("agent-uav4")``.
 
@@ -41,17 +41,16 @@ ROOT = Path(__file__).resolve().parents[2]
 if str(ROOT) not in sys.path:  # `python tests/integration/_swarm.py observe` from anywhere
     sys.path.insert(0, str(ROOT))
 
-from agents._procs import Child, stop_all, swarm_argv  # noqa: E402
-from agents.launch import (  # noqa: E402
-    AIRBORNE_FRAC,
+from agents.launch.flight import AIRBORNE_FRAC, LANDED_M  # noqa: E402
+from agents.launch.plan import (  # noqa: E402
     BRIDGE_CMD_TIMEOUT_S,
     BRIDGE_RATE_HZ,
     BRIDGE_RATE_MAX_HZ,
-    LANDED_M,
     free_tcp_port,
     free_udp_base,
     vehicle_tick_hz,
 )
+from agents.launch.supervisor import Child, stop_all, swarm_argv  # noqa: E402
 
 #: Kinds the bus sends reliably (swarm.bus.RELIABLE_KINDS): their seq must have no gaps.
 RELIABLE_KINDS = ("uwb", "pose", "cmd")

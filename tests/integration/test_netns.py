@@ -45,7 +45,7 @@ import pytest
 from _delay_relay import DelayRelay
 from _swarm import Netns, assert_nothing_lost, monitor_snapshot, report_json, start_monitor, swarm
 
-from agents._procs import Child, stop_all
+from agents.launch.supervisor import Child, stop_all
 
 pytestmark = [pytest.mark.integration]
 

@@ -60,7 +60,7 @@ class _Serial0:
 
 
 def test_tags_from_ground_truth_and_wind_parameters(tmp_path: Path, zenoh_endpoint: str) -> None:
-    from agents._procs import Child, stop_all, swarm_argv
+    from agents.launch.supervisor import Child, stop_all, swarm_argv
     from bridges import sitl
     from swarm.bus import Bus, BusOptions
     from swarm.config import load_scenario

@@ -93,7 +93,7 @@ def test_swarm_foxglove_layout_writes_json(capsys: pytest.CaptureFixture[str], t
 
 
 def test_flags_on_monitor_up_and_replay() -> None:
-    from agents.launch import build_parser, config_from_args
+    from agents.launch.cli import build_parser, config_from_args
     from agents.monitor import _build_parser
     from logs.foxglove_live import check_foxglove_arguments
     from logs.replay import _parser
@@ -114,7 +114,8 @@ def test_flags_on_monitor_up_and_replay() -> None:
 
 
 def test_swarm_up_plans_one_foxglove_server_on_the_ground_role(tmp_path) -> None:
-    from agents.launch import Launch, UpConfig
+    from agents.launch import UpConfig
+    from agents.launch.run import Launch
 
     launch = Launch(UpConfig(scenario="paper", out_dir=tmp_path / "run", foxglove="0.0.0.0:8765",
                              allow_control=True), out=io.StringIO())

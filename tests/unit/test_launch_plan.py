@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
-from agents.launch import VEHICLE_TICK_MAX_HZ, vehicle_tick_hz
+from agents.launch.plan import VEHICLE_TICK_MAX_HZ, vehicle_tick_hz
 
 
 def _bridge_argvs(scenario: str, tmp_path, **cfg):
     import io
 
-    from agents.launch import Launch, UpConfig
+    from agents.launch import UpConfig
+    from agents.launch.run import Launch
 
     launch = Launch(UpConfig(scenario=scenario, out_dir=tmp_path / "run", **cfg), out=io.StringIO())
     launch.plan("tcp/127.0.0.1:7447")

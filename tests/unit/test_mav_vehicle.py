@@ -194,7 +194,7 @@ def test_signed_vehicle_rejects_unsigned_and_wrong_key() -> None:
 @pytest.fixture
 def fleet16(tmp_path):
     """A Fleet of 16 vehicles (UDP sockets bound on free ports) that records its UWB."""
-    from agents.launch import free_udp_base
+    from agents.launch.plan import free_udp_base
     from bridges.vehicle import Fleet
     from swarm.config import load_scenario
     from swarm.tools import scenario_new_main
@@ -238,7 +238,7 @@ def test_uwb_tags_range_in_turn_two_per_slot(fleet16) -> None:
 
 
 def test_uwb_slots_widen_with_speed_and_hold_one_tag_of_few(fleet16) -> None:
-    from agents.launch import free_udp_base
+    from agents.launch.plan import free_udp_base
     from bridges.vehicle import Fleet
     from swarm.config import load_scenario
 
@@ -258,7 +258,7 @@ def test_fleet_flies_the_scenarios_vehicle_model() -> None:
     ArduCopter model's dead time and jerk-limited rise, the same numbers as the model."""
     import numpy as np
 
-    from agents.launch import free_udp_base
+    from agents.launch.plan import free_udp_base
     from bridges.vehicle import Fleet
     from swarm import sim
     from swarm.config import VehicleConfig, load_scenario

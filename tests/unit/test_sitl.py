@@ -242,7 +242,8 @@ def test_instance_specs_argv_and_parm_file(tmp_path: Path) -> None:
 
 
 def test_launch_plan_with_sitl(tmp_path: Path) -> None:
-    from agents.launch import Launch, UpConfig
+    from agents.launch import UpConfig
+    from agents.launch.run import Launch
 
     binary = _exe(tmp_path / "arducopter")
     for source in ("mavlink", "uwb"):
@@ -291,7 +292,7 @@ def test_launch_plan_with_sitl(tmp_path: Path) -> None:
 
 # ---------------------------------------------------------------- argument errors
 def _config(argv: list[str]):
-    from agents.launch import build_parser, config_from_args
+    from agents.launch.cli import build_parser, config_from_args
 
     return config_from_args(build_parser().parse_args(argv))
 

@@ -1,0 +1,366 @@
+"""What ``swarm up`` starts: its configuration, the run directory and every child's argv.
+
+Nothing here starts a process: :class:`Planner` turns an :class:`UpConfig` and its
+scenario into :class:`~agents.launch.supervisor.Proc` entries (name, group, argv, how to
+tell it is up), in start order. The SITL back-end's instance numbers are leased here
+(``bridges.sitl.lease_instances``) and given back by :meth:`Planner.release`.
+
+Rates and timeouts the children measure on the wall clock are scaled by ``--speed`` so
+that they keep their meaning in simulated time.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import random
+import socket
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Final
+
+from agents.launch.supervisor import Child, Proc, ready_word, swarm_argv
+from swarm.errors import SwarmError
+
+if TYPE_CHECKING:
+    from bridges.sitl import InstanceLease, SitlSpec
+    from swarm.config import Scenario
+
+__all__ = ["LaunchError", "Planner", "RunPaths", "UpConfig", "free_tcp_port", "free_udp_base",
+           "vehicle_tick_hz"]
+
+#: The MAVLink bridge's defaults (its --cmd-timeout, --failsafe-timeout, --rate), scaled
+#: by --speed because the bridge measures them on the wall clock.
+BRIDGE_CMD_TIMEOUT_S: Final[float] = 0.5
+BRIDGE_FAILSAFE_TIMEOUT_S: Final[float] = 2.0
+BRIDGE_RATE_HZ: Final[float] = 50.0  # as fast as the agents' commands (the UWB rate)
+#: From ROUTER_MIN_UAVS on, the setpoint rate at speed 1 (the issue's floor): every
+#: setpoint is a datagram the vehicles process parses in Python.
+BRIDGE_RATE_LARGE_HZ: Final[float] = 10.0
+#: The bridges' VehicleState rate (their --state-hz), and from ROUTER_MIN_UAVS on with
+#: UWB positions: every agent's collision gate takes every state, so with 16 UAVs the
+#: states were a third of all deliveries. 5 Hz still keeps a state younger than the
+#: gate's 0.3 s limit. Scaled by --speed like the other rates, up to BRIDGE_STATE_MAX_HZ.
+#: The bridges then also ask their autopilots for the position and attitude telemetry at
+#: that rate (--telemetry-hz), not 10 Hz: 240 fewer datagrams/s at 16 UAVs to pack in
+#: the simulated vehicles and to parse in the bridges.
+BRIDGE_STATE_HZ: Final[float] = 10.0
+BRIDGE_STATE_LARGE_HZ: Final[float] = 5.0
+BRIDGE_STATE_MAX_HZ: Final[float] = 50.0
+#: wall-clock cap on the scaled setpoint rate: at --speed 4 a 50 Hz cap is 12.5 Hz of
+#: simulated time, and that hold-last-setpoint lag broke paper-noisy's links
+BRIDGE_RATE_MAX_HZ: Final[float] = 200.0
+#: The simulated vehicles' physics tick at speed 1 (their --tick-hz), Hz of wall time:
+#: scaled by --speed so that a tick stays 10 ms of simulated time (at --speed 4 a 100 Hz
+#: wall tick was 40 ms simulated, which also capped the 50 Hz UWB stream at 25 Hz and
+#: broke paper-noisy's links), up to VEHICLE_TICK_MAX_HZ.
+VEHICLE_TICK_HZ: Final[float] = 100.0
+VEHICLE_TICK_MAX_HZ: Final[float] = 500.0
+#: From this many UAVs on, ``swarm up`` puts a router in the middle by default (a star of
+#: zenoh clients instead of a mesh of peers; see :meth:`Planner.bus_args`).
+ROUTER_MIN_UAVS: Final[int] = 8
+#: Vehicle back-ends of ``--autopilot``: ``sim`` (``swarm vehicles``) and the real
+#: ArduCopter firmware in SITL (room is left for PX4's SIH).
+AUTOPILOTS: Final[tuple[str, ...]] = ("sim", "arducopter-sitl")
+
+
+def vehicle_tick_hz(speed: float) -> float:
+    """The simulated vehicles' --tick-hz for ``--speed``: 10 ms of simulated time per tick."""
+    return min(VEHICLE_TICK_MAX_HZ, VEHICLE_TICK_HZ * speed)
+
+
+class LaunchError(SwarmError, RuntimeError):
+    """The swarm could not be brought up or flown; the message says which process/step."""
+
+
+@dataclass(frozen=True)
+class UpConfig:
+    """What ``swarm up`` runs (validated by :func:`agents.launch.cli.config_from_args`).
+
+    duration_s: scenario time to fly after ``start``, simulated s (None: the scenario's).
+    speed: simulated time / wall time. mavlink: agent id -> MAVLink URL of an external
+    vehicle (all UAVs or none). position_source: ``uwb`` or ``mavlink`` (None: ``uwb`` in
+    simulation, ``mavlink`` for external vehicles and SITL). autopilot: one of
+    :data:`AUTOPILOTS`; for ``arducopter-sitl`` the resolved binary, the defaults file
+    (None: SITL's own) and the home heading of every UAV (compass deg; None: each UAV's
+    scenario yaw).
+    """
+
+    scenario: str = "paper"
+    duration_s: float | None = None
+    speed: float = 1.0
+    out_dir: Path | None = None
+    record: bool = True
+    router: bool = False
+    mesh: bool = False
+    mavlink: dict[str, str] = field(default_factory=dict)
+    position_source: str | None = None
+    autopilot: str = "sim"
+    sitl_binary: Path | None = None
+    sitl_defaults: Path | None = None
+    sitl_heading_deg: float | None = None
+    secure: bool = False
+    json: bool = False
+    start_timeout_s: float | None = None
+    takeoff_timeout_s: float | None = None
+    land_timeout_s: float | None = None
+    #: bound on waiting after take-off for every agent's yaw and targets (start gate), s
+    start_gate_timeout_s: float = 60.0
+    foxglove: str | None = None  # [HOST:]PORT of a live Foxglove server (swarm foxglove serve)
+    allow_control: bool = False
+    foxglove_backlog: int = 1024
+
+
+@dataclass(frozen=True)
+class RunPaths:
+    """The run directory's layout (``--out``, default ``runs/<timestamp>/``)."""
+
+    out_dir: Path
+
+    @classmethod
+    def of(cls, out_dir: Path | None) -> RunPaths:
+        stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+        return cls(Path(out_dir) if out_dir is not None else Path("runs") / stamp)
+
+    @property
+    def logs_dir(self) -> Path:
+        return self.out_dir / "logs"
+
+    @property
+    def mcap_path(self) -> Path:
+        return self.out_dir / "run.mcap"
+
+    @property
+    def report_dir(self) -> Path:
+        return self.out_dir / "report"
+
+    @property
+    def keys_dir(self) -> Path:
+        return self.out_dir / "keys"
+
+
+def free_tcp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def free_udp_base(n: int, *, spacing: int = 10, tries: int = 200) -> int:
+    """A base port P such that UDP P + spacing*k (k < n) are all free on 127.0.0.1 now."""
+    rng = random.Random()
+    for _ in range(tries):
+        base = rng.randrange(20000, 60000 - spacing * n)
+        socks: list[socket.socket] = []
+        try:
+            for k in range(n):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", base + spacing * k))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise LaunchError(f"no free block of {n} UDP ports (spacing {spacing}) on 127.0.0.1")
+
+
+class Planner:
+    """The process list of one run, built without starting anything.
+
+    ``position_source`` is the agents' (resolved: ``uwb`` in simulation, ``mavlink`` for
+    external vehicles and SITL); ``sitl_lease``/``sitl_specs`` are set by :meth:`plan`
+    with ``--autopilot arducopter-sitl``.
+    """
+
+    def __init__(self, cfg: UpConfig, scenario: Scenario, paths: RunPaths) -> None:
+        self.cfg = cfg
+        self.scenario = scenario
+        self.paths = paths
+        self.ids = scenario.ids
+        self.external = bool(cfg.mavlink)
+        self.sitl = cfg.autopilot == "arducopter-sitl"
+        self.position_source = cfg.position_source or (
+            "mavlink" if self.external or self.sitl else "uwb")
+        self.sitl_lease: InstanceLease | None = None  # while SITL runs
+        self.sitl_specs: list[SitlSpec] = []  # one per UAV
+
+    # ---- pieces -----------------------------------------------------------------------
+    def bus_args(self, endpoint: str, role: str) -> list[str]:
+        """A child's bus flags: connect to ``endpoint`` as ``role`` (its --secure identity)."""
+        args = ["--connect", endpoint, "--no-multicast"]
+        if self.cfg.router and not self.cfg.secure:
+            # A star: each child is a client of the router, which fans the samples out.
+            # As peers they would also mesh with each other (34 processes at 16 UAVs:
+            # every put written once per subscribing process, by Python). Measured at 16
+            # UAVs, 30 s: agent CPU 7 % -> 5 % each, command latency p99 2.1 s -> 81 ms.
+            # (--secure keeps its per-role peer configurations.)
+            args += ["--mode", "client"]
+        if self.cfg.secure:
+            from swarm import security
+
+            args += ["--zenoh-config", str(security.role_config_path(self.paths.keys_dir, role))]
+        return args
+
+    def _proc(self, name: str, group: str, argv: list[str], *, token: str | None = None,
+              ready: Callable[[str], bool] | None = None, cwd: Path | None = None) -> Proc:
+        return Proc(Child(name, argv, self.paths.logs_dir / f"{name}.log", cwd=cwd), group,
+                    token, ready)
+
+    def router(self, endpoint: str) -> Proc:
+        """The zenoh router listening on ``endpoint`` (with --router)."""
+        secure: list[str] = []
+        if self.cfg.secure:
+            from swarm import security
+
+            secure = ["--zenoh-config",
+                      str(security.role_config_path(self.paths.keys_dir, "router"))]
+        return self._proc("router", "router", swarm_argv(
+            "router", "--listen", endpoint, "--no-multicast", *secure))
+
+    # ---- the whole list ---------------------------------------------------------------
+    def plan(self, endpoint: str) -> list[Proc]:
+        """Every process but the router, in start order, their children connecting to
+        ``endpoint``."""
+        procs = self._ground(endpoint)
+        urls = dict(self.cfg.mavlink)
+        if self.sitl:
+            sitl_procs, urls = self._sitl(endpoint)
+            procs += sitl_procs
+        elif not self.external:
+            vehicles, urls = self._vehicles(endpoint)
+            procs.append(vehicles)
+        return procs + self._agents(endpoint) + self._bridges(endpoint, urls)
+
+    def _ground(self, endpoint: str) -> list[Proc]:
+        """The recorder and the live Foxglove server, if asked for."""
+        sc = self.cfg.scenario
+        procs: list[Proc] = []
+        if self.cfg.record:
+            procs.append(self._proc(
+                "recorder", "recorder",
+                swarm_argv("record", "--out", str(self.paths.mcap_path), "--swarm",
+                           self.scenario.swarm, "--scenario", sc,
+                           *self.bus_args(endpoint, "ground")),
+                # its token is swarm/<s>/_recorder/alive, not the API's
+                # process_alive_key form: wait on its 'ready' line only
+                token=None, ready=ready_word))
+        if self.cfg.foxglove is not None:
+            procs.append(self._proc(
+                "foxglove", "foxglove",
+                swarm_argv("foxglove", "serve", "--foxglove", self.cfg.foxglove,
+                           "--swarm", self.scenario.swarm, "--scenario", sc,
+                           "--foxglove-backlog", str(self.cfg.foxglove_backlog),
+                           *(["--allow-control"] if self.cfg.allow_control else []),
+                           *self.bus_args(endpoint, "ground")),
+                token=None, ready=ready_word))
+        return procs
+
+    def _vehicles(self, endpoint: str) -> tuple[Proc, dict[str, str]]:
+        """``swarm vehicles`` on a free block of UDP ports, and the bridges' URLs."""
+        base = free_udp_base(len(self.ids))
+        speed = ["--speed", repr(self.cfg.speed)] if self.cfg.speed != 1.0 else []
+        proc = self._proc(
+            "vehicles", "vehicles",
+            swarm_argv("vehicles", "--scenario", self.cfg.scenario, "--base-port", str(base),
+                       *speed, "--tick-hz", repr(vehicle_tick_hz(self.cfg.speed)),
+                       *self.bus_args(endpoint, "sim")),
+            token=None, ready=lambda line: line.startswith('{"vehicles"'))
+        return proc, {a: f"udpout:127.0.0.1:{base + 10 * k}" for k, a in enumerate(self.ids)}
+
+    def _sitl(self, endpoint: str) -> tuple[list[Proc], dict[str, str]]:
+        """One ArduCopter SITL per UAV, the gusts' driver if the scenario has gusts, the
+        tags with UWB positions; and the bridges' URLs.
+
+        The instance numbers are leased (``bridges.sitl.lease_instances``) until
+        :meth:`release` gives them back."""
+        from bridges import sitl
+
+        assert self.cfg.sitl_binary is not None  # config_from_args resolved it
+        self.sitl_lease = sitl.lease_instances(len(self.ids))
+        self.sitl_specs = sitl.plan_instances(
+            self.scenario, binary=Path(self.cfg.sitl_binary), defaults=self.cfg.sitl_defaults,
+            instances=self.sitl_lease.instances, run_dir=self.paths.out_dir,
+            heading_deg=self.cfg.sitl_heading_deg)
+        procs: list[Proc] = []
+        for spec in self.sitl_specs:
+            spec.write_parm()
+            procs.append(self._proc(f"sitl-{spec.agent}", "sitl", spec.argv(),
+                                    ready=sitl.ready_line, cwd=spec.workdir))
+        instances = ["--scenario", self.cfg.scenario, "--instances",
+                     ",".join(str(s.instance) for s in self.sitl_specs)]
+        if sitl.has_gusts(self.scenario.wind):
+            procs.append(self._proc("sitl-wind", "vehicles", swarm_argv("sitl-wind", *instances),
+                                    token=None, ready=ready_word))
+        if self.position_source == "uwb":
+            procs.append(self._proc(
+                "sitl-tags", "vehicles",
+                swarm_argv("sitl-tags", *instances, *self.bus_args(endpoint, "sim")),
+                token=None, ready=ready_word))
+        return procs, {spec.agent: spec.bridge_url for spec in self.sitl_specs}
+
+    def _agents(self, endpoint: str) -> list[Proc]:
+        from swarm import keys
+
+        # The agents have no --speed: their limits are wall-clock seconds, so scale them
+        # to keep their meaning in simulated time (x speed faster data).
+        x = self.cfg.speed
+        agent_speed = ["--stale", repr(self.scenario.safety.stale_s / x)] if x != 1.0 else []
+        return [self._proc(
+            f"agent-{agent}", "agent",
+            swarm_argv("agent", "--id", agent, "--scenario", self.cfg.scenario,
+                       "--position-source", self.position_source, *agent_speed,
+                       "--state-dir", str(self.paths.out_dir / "state"),
+                       *self.bus_args(endpoint, agent)),
+            token=keys.alive_key(self.scenario.swarm, agent), ready=ready_word)
+            for agent in self.ids]
+
+    def bridge_rates(self) -> list[str]:
+        """The bridges' rate and timeout flags for this swarm's size, speed and position
+        source."""
+        # Like the agents, the bridges measure on the wall clock: scaled by --speed.
+        x = self.cfg.speed
+        large_swarm = len(self.ids) >= ROUTER_MIN_UAVS
+        rate_hz = BRIDGE_RATE_LARGE_HZ if large_swarm else BRIDGE_RATE_HZ
+        flags = [
+            "--cmd-timeout", repr(BRIDGE_CMD_TIMEOUT_S / x),
+            "--failsafe-timeout", repr(BRIDGE_FAILSAFE_TIMEOUT_S / x),
+        ] if x != 1.0 else []
+        flags += ["--rate", repr(min(BRIDGE_RATE_MAX_HZ, rate_hz * x))]
+        large = large_swarm and self.position_source == "uwb"
+        state_hz = BRIDGE_STATE_LARGE_HZ if large else BRIDGE_STATE_HZ
+        flags += ["--state-hz", repr(min(BRIDGE_STATE_MAX_HZ, state_hz * x))]
+        if self.position_source == "mavlink":
+            # the agents step on the autopilot's positions: ask for them at the control
+            # rate (a 10 Hz position, up to 100 ms old when stepped, was one of the lags
+            # that broke links on ArduCopter SITL)
+            flags += ["--telemetry-hz", repr(self.scenario.control_rate_hz)]
+        elif large:  # telemetry no faster than the states made of it (simulated-time Hz)
+            flags += ["--telemetry-hz", repr(state_hz)]
+        return flags
+
+    def _bridges(self, endpoint: str, urls: dict[str, str]) -> list[Proc]:
+        from swarm import keys
+
+        rates = self.bridge_rates()
+        alt = self.scenario.altitude_m
+        return [self._proc(
+            f"bridge-{agent}", "bridge",
+            swarm_argv("bridge", "mavlink", "--id", agent, "--mavlink", urls[agent],
+                       "--arm", "--takeoff", repr(alt), "--scenario", self.cfg.scenario,
+                       *rates, *self.bus_args(endpoint, agent)),
+            token=keys.process_alive_key(self.scenario.swarm, agent, "bridge"))
+            for agent in self.ids]
+
+    def backend_text(self) -> str:
+        """The vehicles' back-end, for the start-up line."""
+        if self.sitl:
+            return (f"ArduCopter SITL instances "
+                    f"{', '.join(str(s.instance) for s in self.sitl_specs)}")
+        return "external vehicles" if self.external else "simulated vehicles"
+
+    def release(self) -> None:
+        """Give the SITL instance numbers back (once the instances are stopped)."""
+        if self.sitl_lease is not None:
+            self.sitl_lease.release()
+            self.sitl_lease = None
