@@ -38,13 +38,17 @@ import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from logs._mcapio import McapFormatError, Recording, open_recording
 from swarm import keys as _keys
 from swarm import messages as _msgs
+
+if TYPE_CHECKING:
+    from swarm.config import Scenario
+    from swarm.fov import SectorGeom
 
 __all__ = ["FlightData", "Verdict", "compute_verdict", "load_flight", "main", "make_figures"]
 
@@ -68,7 +72,7 @@ class FlightData:
     """
 
     path: str
-    scenario: Any
+    scenario: Scenario
     ids: tuple[str, ...]
     t0_ns: int
     poses: dict[str, Series]
@@ -93,7 +97,7 @@ class FlightData:
         return lo, hi
 
 
-def load_flight(rec: Recording, scenario: Any | None = None) -> FlightData:
+def load_flight(rec: Recording, scenario: Scenario | None = None) -> FlightData:
     """Decode the typed channels of ``rec`` (scenario from its attachment if not given).
 
     Raises ValueError (McapFormatError for a corrupt chunk) naming what is wrong.
@@ -421,6 +425,11 @@ def compute_verdict(fd: FlightData, margins: list[EdgeMargins] | None = None,
 
 
 # ----------------------------------------------------------------------------- figures
+#: The figures :func:`make_figures` writes, in order.
+FIGURES: tuple[str, ...] = ("commands.png", "positions.png", "margins.png", "distances.png",
+                            "trajectories.png")
+
+
 def make_figures(fd: FlightData, out_dir: str | Path, margins: list[EdgeMargins] | None = None,
                  distances: list[PairDistance] | None = None) -> list[Path]:
     """Write the five PNG figures into ``out_dir``; returns their paths."""
@@ -429,67 +438,65 @@ def make_figures(fd: FlightData, out_dir: str | Path, margins: list[EdgeMargins]
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from logs.foxglove import sector_shape
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    sc = fd.scenario
     margins = edge_margins(fd) if margins is None else margins
     distances = pair_distances(fd) if distances is None else distances
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    t0 = fd.t0_ns
-
-    def ts(t: np.ndarray) -> np.ndarray:
-        return (t - t0) / 1e9
-
+    draw = (lambda: _fig_series(plt, fd, colors, "cmds"),
+            lambda: _fig_series(plt, fd, colors, "poses"),
+            lambda: _fig_margins(plt, fd, margins),
+            lambda: _fig_distances(plt, fd, colors, distances),
+            lambda: _fig_trajectories(plt, fd, colors))
     paths = []
-
-    def save(fig: Any, name: str) -> None:
-        p = out / name
-        fig.savefig(p, dpi=110)
+    for name, make in zip(FIGURES, draw, strict=True):
+        fig = make()
+        path = out / name
+        fig.savefig(path, dpi=110)
         plt.close(fig)
-        paths.append(p)
+        paths.append(path)
+    return paths
 
-    # 1. commands
+
+def _seconds(fd: FlightData, t_ns: np.ndarray) -> np.ndarray:
+    """Recording times (ns) as seconds since the flight's first sample."""
+    return (t_ns - fd.t0_ns) / 1e9
+
+
+def _fig_series(plt: Any, fd: FlightData, colors: list[str], which: str) -> Any:
+    """The x and y of every agent's commands (``cmds``, ±v_max dotted) or positions
+    (``poses``) over time, one panel each."""
+    commands = which == "cmds"
+    series = fd.cmds if commands else fd.poses
     fig, axes = plt.subplots(2, 1, figsize=(10, 6), sharex=True, constrained_layout=True)
     for k, a in enumerate(fd.ids):
-        c = fd.cmds[a]
+        c = series[a]
         for ax_i, ax in enumerate(axes):
-            ax.plot(ts(c.t_ns), c.values[:, ax_i] if len(c.values) else [], lw=1.2,
-                    color=colors[k % len(colors)], label=a)
-    for ax, lab in zip(axes, ("$u_x$ (m/s)", "$u_y$ (m/s)"), strict=True):
+            ax.plot(_seconds(fd, c.t_ns), c.values[:, ax_i] if len(c.values) else [],
+                    lw=1.2 if commands else 1.4, color=colors[k % len(colors)], label=a)
+    labels = ("$u_x$ (m/s)", "$u_y$ (m/s)") if commands else ("x (m, east)", "y (m, north)")
+    for ax, lab in zip(axes, labels, strict=True):
         ax.set_ylabel(lab)
         ax.grid(alpha=0.3)
-        ax.axhline(sc.limits.v_max_mps, color="k", ls=":", lw=0.8)
-        ax.axhline(-sc.limits.v_max_mps, color="k", ls=":", lw=0.8)
+        if commands:
+            v_max = fd.scenario.limits.v_max_mps
+            ax.axhline(v_max, color="k", ls=":", lw=0.8)
+            ax.axhline(-v_max, color="k", ls=":", lw=0.8)
     axes[0].legend(ncol=len(fd.ids), loc="upper right", fontsize=9)
-    axes[0].set_title("Velocity commands (ENU), dotted: ±v_max")
+    axes[0].set_title("Velocity commands (ENU), dotted: ±v_max" if commands else "Positions")
     axes[-1].set_xlabel("time (s)")
-    save(fig, "commands.png")
+    return fig
 
-    # 2. positions
-    fig, axes = plt.subplots(2, 1, figsize=(10, 6), sharex=True, constrained_layout=True)
-    for k, a in enumerate(fd.ids):
-        p = fd.poses[a]
-        for ax_i, ax in enumerate(axes):
-            ax.plot(ts(p.t_ns), p.values[:, ax_i] if len(p.values) else [], lw=1.4,
-                    color=colors[k % len(colors)], label=a)
-    for ax, lab in zip(axes, ("x (m, east)", "y (m, north)"), strict=True):
-        ax.set_ylabel(lab)
-        ax.grid(alpha=0.3)
-    axes[0].legend(ncol=len(fd.ids), loc="upper right", fontsize=9)
-    axes[0].set_title("Positions")
-    axes[-1].set_xlabel("time (s)")
-    save(fig, "positions.png")
 
-    # 3. margins
+def _fig_margins(plt: Any, fd: FlightData, margins: list[EdgeMargins]) -> Any:
+    """The four FOV margins of every link over time, one panel per link."""
     n_e = max(len(margins), 1)
     fig, axes = plt.subplots(n_e, 1, figsize=(10, 2.4 * n_e + 0.8), sharex=True,
                              constrained_layout=True, squeeze=False)
     labels = ("$q_1$ (range)", "$q_2$ (left)", "$q_3$ (rear)", "$q_4$ (right)")
     for ax, m in zip(axes[:, 0], margins, strict=False):
         for q in range(4):
-            ax.plot(ts(m.t_ns), m.margins_m[:, q], lw=1.2, label=labels[q])
+            ax.plot(_seconds(fd, m.t_ns), m.margins_m[:, q], lw=1.2, label=labels[q])
         ax.axhline(0.0, color="r", ls="--", lw=1.0, label="boundary")
         lo = float(m.margins_m.min()) if m.margins_m.size else 0.0
         ax.set_ylabel("margin (m)")
@@ -499,12 +506,17 @@ def make_figures(fd: FlightData, out_dir: str | Path, margins: list[EdgeMargins]
     axes[0, 0].legend(ncol=5, loc="upper right", fontsize=8)
     axes[-1, 0].set_xlabel("time (s)")
     fig.suptitle("FOV margins (recomputed from poses; > 0: inside s̃)")
-    save(fig, "margins.png")
+    return fig
 
-    # 4. distances
+
+def _fig_distances(plt: Any, fd: FlightData, colors: list[str],
+                   distances: list[PairDistance]) -> Any:
+    """Every pair's distance over time against R_c and r_h."""
+    sc = fd.scenario
     fig, ax = plt.subplots(figsize=(10, 4.5), constrained_layout=True)
     for k, d in enumerate(distances):
-        ax.plot(ts(d.t_ns), d.distance_m, lw=1.2, color=colors[k % len(colors)], label=d.name)
+        ax.plot(_seconds(fd, d.t_ns), d.distance_m, lw=1.2, color=colors[k % len(colors)],
+                label=d.name)
     ax.axhline(sc.collision.r_c_m, color="orange", ls="--", lw=1.0,
                label=f"$R_c$ = {sc.collision.r_c_m:g} m")
     ax.axhline(sc.collision.r_h_m, color="r", ls="--", lw=1.0,
@@ -515,9 +527,13 @@ def make_figures(fd: FlightData, out_dir: str | Path, margins: list[EdgeMargins]
     ax.set_title("Inter-agent distances")
     ax.grid(alpha=0.3)
     ax.legend(ncol=4, fontsize=8, loc="upper right")
-    save(fig, "distances.png")
+    return fig
 
-    # 5. top-down trajectories with sectors at start and end
+
+def _fig_trajectories(plt: Any, fd: FlightData, colors: list[str]) -> Any:
+    """Top-down trajectories with the sectors at the start and at the end, the links as
+    arrows (i senses j)."""
+    sc = fd.scenario
     fig, ax = plt.subplots(figsize=(10, 8), constrained_layout=True)
     geoms = sc.sector_geoms()
     used = {(i, int(k)) for (i, _), k in zip(sc.edges, sc.edge_sectors(), strict=True)}
@@ -527,31 +543,13 @@ def make_figures(fd: FlightData, out_dir: str | Path, margins: list[EdgeMargins]
             continue
         col = colors[k % len(colors)]
         ax.plot(p.values[:, 0], p.values[:, 1], color=col, lw=1.5, label=a)
-        i = k
         for which, idx, alpha in (("start", 0, 0.35), ("end", -1, 0.9)):
             pos = p.values[idx]
             _, yv = fd.yaw[a]
-            yaw = float(yv[0 if which == "start" else -1]) if len(yv) else sc.agents[i].yaw_rad
+            yaw = float(yv[0 if which == "start" else -1]) if len(yv) else sc.agents[k].yaw_rad
             ax.plot(*pos, "o", color=col, ms=7, alpha=alpha, mec="k")
-            for s_idx, (cfg, g) in enumerate(zip(sc.agents[i].sectors, geoms[i], strict=True)):
-                shape = sector_shape(cfg.mount_rad, cfg.beta_rad, cfg.radius_m,
-                                     np.asarray(g.vp.offsets_m), np.asarray(g.vp.radii_m))
-                th = yaw + cfg.mount_rad
-                rot = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
-                o = shape.outline_m @ rot.T + pos
-                in_use = (i, s_idx) in used
-                if not in_use:  # sectors holding no link: a faint outline at the end only
-                    if which == "end":
-                        ax.plot(*np.vstack([o, o[:1]]).T, color=col, lw=0.5, alpha=0.15)
-                    continue
-                if which == "end":
-                    ax.fill(o[:, 0], o[:, 1], color=col, alpha=0.07, lw=0)
-                ax.plot(*np.vstack([o, o[:1]]).T, color=col, lw=0.9, alpha=alpha * 0.7,
-                        ls="-" if which == "end" else ":")
-                if True:
-                    for arc in shape.arcs_m:
-                        w = arc @ rot.T + pos
-                        ax.plot(w[:, 0], w[:, 1], color=col, lw=1.2, alpha=alpha, ls="--")
+            _draw_sectors(ax, sc, geoms[k], k, pos=pos, yaw=yaw, used=used, col=col,
+                          alpha=alpha, end=which == "end")
         ax.annotate(a, p.values[-1], textcoords="offset points", xytext=(6, 6), fontsize=9)
     for i, j in sc.edges:
         pa, pb = fd.poses[fd.ids[i]], fd.poses[fd.ids[j]]
@@ -566,8 +564,34 @@ def make_figures(fd: FlightData, out_dir: str | Path, margins: list[EdgeMargins]
                  "(solid), s̃ dashed; faint: other sectors; arrows: i senses j", fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize=9)
-    save(fig, "trajectories.png")
-    return paths
+    return fig
+
+
+def _draw_sectors(ax: Any, sc: Scenario, geoms: Sequence[SectorGeom], i: int, *,
+                  pos: np.ndarray, yaw: float, used: set[tuple[int, int]], col: str,
+                  alpha: float, end: bool) -> None:
+    """Agent ``i``'s sectors at ``pos`` (world xy, m) and ``yaw`` (ENU rad): those holding
+    a link outlined (solid at the ``end``, dotted at the start) with s̃ dashed, the others
+    faint at the end only."""
+    from logs.foxglove import sector_shape
+
+    for s_idx, (cfg, g) in enumerate(zip(sc.agents[i].sectors, geoms, strict=True)):
+        shape = sector_shape(cfg.mount_rad, cfg.beta_rad, cfg.radius_m,
+                             np.asarray(g.vp.offsets_m), np.asarray(g.vp.radii_m))
+        th = yaw + cfg.mount_rad
+        rot = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
+        o = shape.outline_m @ rot.T + pos
+        if (i, s_idx) not in used:  # sectors holding no link: a faint outline at the end only
+            if end:
+                ax.plot(*np.vstack([o, o[:1]]).T, color=col, lw=0.5, alpha=0.15)
+            continue
+        if end:
+            ax.fill(o[:, 0], o[:, 1], color=col, alpha=0.07, lw=0)
+        ax.plot(*np.vstack([o, o[:1]]).T, color=col, lw=0.9, alpha=alpha * 0.7,
+                ls="-" if end else ":")
+        for arc in shape.arcs_m:
+            w = arc @ rot.T + pos
+            ax.plot(w[:, 0], w[:, 1], color=col, lw=1.2, alpha=alpha, ls="--")
 
 
 def _text(v: Verdict) -> str:

@@ -623,34 +623,10 @@ def init_keys(
         KeysExistError: ``out_dir`` already holds a key set and ``force`` is False.
         SecurityError / InvalidIdError: bad names, kinds, days, hosts or endpoints.
     """
-    validate_id(swarm, "swarm id")
-    if isinstance(days, bool) or not isinstance(days, int) or not 1 <= days <= 3650:
-        raise SecurityError(f"days must be an integer in 1..3650, got {days!r}")
-    roles = _parse_roles(agents, grounds, routers, sims)
+    roles = _check_key_args(swarm, days, (agents, grounds, routers, sims), hosts=hosts,
+                            connect=connect, key_type=key_type)
     hosts = dict(hosts or {})
-    for name, extra in hosts.items():
-        if name not in roles:
-            raise SecurityError(f"--san {name}=...: {name!r} is not a role ({', '.join(roles)})")
-        for host in extra:
-            _san_entry(host, f"role {name!r} SAN")  # refuse before anything is written
-    for endpoint in connect:
-        _check_tls_endpoint(endpoint, "connect")
-    if key_type not in KEY_TYPES:
-        raise SecurityError(f"key type {key_type!r}: expected one of {', '.join(KEY_TYPES)}")
-
-    out = Path(out_dir).expanduser().resolve()
-    manifest_path = out / MANIFEST
-    existing = [p for p in (manifest_path, out / CA_DIR, out / ROLES_DIR) if p.exists()]
-    if existing and not force:
-        raise KeysExistError(
-            f"{out} already holds a key set ({', '.join(p.name for p in existing)}): "
-            "use --force to replace it (a new CA: every old certificate stops working)"
-        )
-    if out.exists() and not out.is_dir():
-        raise SecurityError(f"output {out} exists and is not a directory")
-    if force:
-        _remove_old(out)
-
+    out = _prepare_out_dir(out_dir, force)
     now = dt.datetime.now(dt.UTC).replace(microsecond=0)
     ca_key, ca_cert = _make_ca(swarm, now, days, key_type)
     ca_cert_path = out / CA_DIR / "ca.pem"
@@ -664,46 +640,16 @@ def init_keys(
     fingerprints: dict[str, str] = {}
     for name, kind in roles.items():
         role_dir = out / ROLES_DIR / name
-        role_files = RoleFiles(
-            name=name,
-            kind=kind,
-            cert_path=role_dir / CERT_FILE,
-            key_path=role_dir / KEY_FILE,
-            config_path=role_dir / CONFIG_FILE,
-        )
-        key, cert = _make_leaf(
-            name,
-            kind,
-            hosts=tuple(hosts.get(name, ())),
-            ca_key=ca_key,
-            ca_cert=ca_cert,
-            now=now,
-            days=days,
-            key_type=key_type,
-        )
-        _write(role_files.key_path, _key_pem(key), 0o600)
-        _write(role_files.cert_path, _cert_pem(cert), 0o644)
+        files[name] = RoleFiles(name=name, kind=kind, cert_path=role_dir / CERT_FILE,
+                                key_path=role_dir / KEY_FILE, config_path=role_dir / CONFIG_FILE)
+        key, cert = _make_leaf(name, kind, hosts=tuple(hosts.get(name, ())), ca_key=ca_key,
+                               ca_cert=ca_cert, now=now, days=days, key_type=key_type)
+        _write(files[name].key_path, _key_pem(key), 0o600)
+        _write(files[name].cert_path, _cert_pem(cert), 0o644)
         fingerprints[name] = _fingerprint(cert)
-        files[name] = role_files
-
     for role_files in files.values():
-        is_router = role_files.kind == "router"
-        config = zenoh_config(
-            swarm=swarm,
-            role=role_files,
-            ca_cert_path=ca_cert_path,
-            roles=roles,
-            connect=() if is_router else connect,
-            listen=connect if is_router else (),
-        )
-        header = (
-            f"// zenoh config of role {role_files.name!r} ({role_files.kind}) in swarm {swarm!r}.\n"
-            "// Written by `swarm keys init`; TLS-only, mutual TLS, access control (see\n"
-            "// swarm/security.py). Endpoints come from the launcher unless set here.\n"
-        )
-        _write(
-            role_files.config_path, (header + json.dumps(config, indent=2) + "\n").encode(), 0o644
-        )
+        _write_role_config(role_files, swarm=swarm, ca_cert_path=ca_cert_path, roles=roles,
+                           connect=connect)
 
     manifest = {
         "version": MANIFEST_VERSION,
@@ -723,6 +669,7 @@ def init_keys(
             for name, rf in files.items()
         },
     }
+    manifest_path = out / MANIFEST
     _write(manifest_path, (json.dumps(manifest, indent=2) + "\n").encode(), 0o644)
     _log.info("wrote key set for swarm %s (%d roles) to %s", swarm, len(files), out)
     return KeySet(
@@ -734,6 +681,64 @@ def init_keys(
         roles=files,
         not_after=ca_cert.not_valid_after_utc,
     )
+
+
+def _check_key_args(swarm: str, days: int, names: tuple[Sequence[str], ...], *,
+                    hosts: Mapping[str, Sequence[str]] | None, connect: Sequence[str],
+                    key_type: str) -> dict[str, str]:
+    """:func:`init_keys`'s arguments checked before anything is written; the roles
+    (name -> kind) from ``names`` = (agents, grounds, routers, sims)."""
+    validate_id(swarm, "swarm id")
+    if isinstance(days, bool) or not isinstance(days, int) or not 1 <= days <= 3650:
+        raise SecurityError(f"days must be an integer in 1..3650, got {days!r}")
+    roles = _parse_roles(*names)
+    for name, extra in (hosts or {}).items():
+        if name not in roles:
+            raise SecurityError(f"--san {name}=...: {name!r} is not a role ({', '.join(roles)})")
+        for host in extra:
+            _san_entry(host, f"role {name!r} SAN")  # refuse before anything is written
+    for endpoint in connect:
+        _check_tls_endpoint(endpoint, "connect")
+    if key_type not in KEY_TYPES:
+        raise SecurityError(f"key type {key_type!r}: expected one of {', '.join(KEY_TYPES)}")
+    return roles
+
+
+def _prepare_out_dir(out_dir: str | os.PathLike[str], force: bool) -> Path:
+    """The resolved output directory, cleared of an old key set with ``force``
+    (KeysExistError without)."""
+    out = Path(out_dir).expanduser().resolve()
+    existing = [p for p in (out / MANIFEST, out / CA_DIR, out / ROLES_DIR) if p.exists()]
+    if existing and not force:
+        raise KeysExistError(
+            f"{out} already holds a key set ({', '.join(p.name for p in existing)}): "
+            "use --force to replace it (a new CA: every old certificate stops working)"
+        )
+    if out.exists() and not out.is_dir():
+        raise SecurityError(f"output {out} exists and is not a directory")
+    if force:
+        _remove_old(out)
+    return out
+
+
+def _write_role_config(role_files: RoleFiles, *, swarm: str, ca_cert_path: Path,
+                       roles: Mapping[str, str], connect: Sequence[str]) -> None:
+    """The role's zenoh config: ``connect`` endpoints as a router's listen, else its own."""
+    is_router = role_files.kind == "router"
+    config = zenoh_config(
+        swarm=swarm,
+        role=role_files,
+        ca_cert_path=ca_cert_path,
+        roles=roles,
+        connect=() if is_router else connect,
+        listen=connect if is_router else (),
+    )
+    header = (
+        f"// zenoh config of role {role_files.name!r} ({role_files.kind}) in swarm {swarm!r}.\n"
+        "// Written by `swarm keys init`; TLS-only, mutual TLS, access control (see\n"
+        "// swarm/security.py). Endpoints come from the launcher unless set here.\n"
+    )
+    _write(role_files.config_path, (header + json.dumps(config, indent=2) + "\n").encode(), 0o644)
 
 
 def _remove_old(out: Path) -> None:
