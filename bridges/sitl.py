@@ -62,10 +62,13 @@ import time
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any, Final
+from typing import IO, TYPE_CHECKING, Any, Final
 
 from swarm.errors import SwarmError
 from swarm.process import add_log_options, setup_logging, stop_event_on_signals
+
+if TYPE_CHECKING:
+    from swarm.config import Scenario, WindConfig
 
 __all__ = [
     "DEFAULTS_NAME",
@@ -290,7 +293,7 @@ def lease_instances(count: int, *, limit: int = MAX_INSTANCES, lock_dir: Path | 
 
 
 # ---------------------------------------------------------------- wind and parm files
-def wind_params(wind: Any) -> dict[str, float]:
+def wind_params(wind: WindConfig) -> dict[str, float]:
     """The scenario's ``[wind]`` (a :class:`swarm.config.WindConfig`) as SITL's initial
     wind parameters (see the module docstring: the mean; the gusts come from
     ``swarm sitl-wind``)."""
@@ -305,7 +308,7 @@ def wind_params(wind: Any) -> dict[str, float]:
     }
 
 
-def has_gusts(wind: Any) -> bool:
+def has_gusts(wind: WindConfig) -> bool:
     """True when the scenario's wind varies (``swarm sitl-wind`` must drive SITL's)."""
     return float(wind.gust_max_mps) > 0.0
 
@@ -372,7 +375,7 @@ class SitlSpec:
         return self.parm_path
 
 
-def plan_instances(scenario: Any, *, binary: Path, defaults: Path | None,
+def plan_instances(scenario: Scenario, *, binary: Path, defaults: Path | None,
                    instances: Sequence[int], run_dir: Path,
                    heading_deg: float | None = None) -> list[SitlSpec]:
     """One :class:`SitlSpec` per UAV of ``scenario`` (scenario order), UAV k on
@@ -690,7 +693,7 @@ class SitlTags:
     its slot (``stale``).
     """
 
-    def __init__(self, scenario: Any, links: Sequence[TruthLink], sink: Any, *,
+    def __init__(self, scenario: Scenario, links: Sequence[TruthLink], sink: Any, *,
                  seed: int | None = None) -> None:
         import numpy as np
 
@@ -829,7 +832,7 @@ class SitlWind:
     the gusts are these).
     """
 
-    def __init__(self, scenario: Any, links: Sequence[WindLink], *,
+    def __init__(self, scenario: Scenario, links: Sequence[WindLink], *,
                  seed: int | None = None) -> None:
         import numpy as np
 

@@ -65,7 +65,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import IO, Any, Final
+from typing import IO, TYPE_CHECKING, Any, Final
 
 import numpy as np
 
@@ -90,6 +90,9 @@ from bridges._mav import (
     yaw_ned_to_enu,
 )
 from swarm.process import add_log_options, setup_logging, stop_event_on_signals
+
+if TYPE_CHECKING:
+    from swarm.config import Scenario
 
 log = logging.getLogger("swarm.vehicles")
 
@@ -629,7 +632,7 @@ class UwbPublisher:
     the scenario's σ. Shared by ``swarm vehicles`` and ``swarm sitl-tags``.
     """
 
-    def __init__(self, bus: Any, scenario: Any) -> None:
+    def __init__(self, bus: Any, scenario: Scenario) -> None:
         from swarm.keys import agent_key
 
         self.ids = scenario.ids
@@ -662,7 +665,7 @@ class Fleet:
 
     def __init__(
         self,
-        scenario: Any,
+        scenario: Scenario,
         *,
         params: VehicleParams,
         base_port: int = DEFAULT_BASE_PORT,

@@ -36,12 +36,15 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Final
+from typing import TYPE_CHECKING, Any, Final
 
 import msgspec
 import numpy as np
 
 from swarm.messages import AgentStatus, Pose, VelocityCmd
+
+if TYPE_CHECKING:
+    from swarm.config import Scenario
 
 __all__ = [
     "AGENTS_TOPIC",
@@ -325,7 +328,7 @@ class FoxgloveDeriver:
     margin_scale_m: margin at which a link's colour is fully green.
     """
 
-    def __init__(self, scenario: Any | None = None, *, scene_period_ns: int = 200_000_000,
+    def __init__(self, scenario: Scenario | None = None, *, scene_period_ns: int = 200_000_000,
                  near_boundary_m: float = 0.25, margin_scale_m: float = 1.0) -> None:
         self._period = int(scene_period_ns)
         self._near = float(near_boundary_m)

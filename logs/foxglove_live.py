@@ -52,7 +52,7 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Final
+from typing import TYPE_CHECKING, Any, Final
 
 import msgspec
 
@@ -61,6 +61,9 @@ from swarm import keys as _keys
 from swarm import messages as _msgs
 from swarm.errors import SwarmError
 from swarm.process import catch_stop_signals
+
+if TYPE_CHECKING:
+    from swarm.config import Scenario
 
 __all__ = [
     "CONTROL_SERVICE",
@@ -335,7 +338,7 @@ class FoxgloveLive:
     :meth:`publish` must be called from one thread (the owner: a feed or a player).
     """
 
-    def __init__(self, *, swarm: str, scenario: Any | None = None, host: str = DEFAULT_HOST,
+    def __init__(self, *, swarm: str, scenario: Scenario | None = None, host: str = DEFAULT_HOST,
                  port: int = 8765, control: Callable[[str, str, str], int] | None = None,
                  backlog: int = DEFAULT_BACKLOG,
                  playback_range_ns: tuple[int, int] | None = None,
@@ -808,7 +811,7 @@ class RecordingPlayer:
 
 
 # ------------------------------------------------------------------------- layout
-def layout(scenario: Any | None = None) -> dict[str, Any]:
+def layout(scenario: Scenario | None = None) -> dict[str, Any]:
     """A Foxglove layout (built with foxglove.layouts): 3D scene, margins plot, log, modes
     table and (for ``--allow-control``) one button per control. ``scenario`` adds one plot
     series per sensing link; without it the plot draws every link as a labelled series."""
@@ -962,7 +965,7 @@ def render_main(argv: Sequence[str] | None = None) -> int:
 
 
 # ------------------------------------------------------------------------- serve
-def open_live(bus: Any, *, swarm: str, scenario: Any | None, endpoint: tuple[str, int],
+def open_live(bus: Any, *, swarm: str, scenario: Scenario | None, endpoint: tuple[str, int],
               allow_control: bool, backlog: int = DEFAULT_BACKLOG) -> tuple[FoxgloveLive, BusFeed]:
     """A server on ``endpoint`` fed from ``bus`` (controls to the bus when allowed), started."""
     control = BusControl(bus, swarm) if allow_control else None

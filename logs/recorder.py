@@ -47,7 +47,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
-from typing import Any, BinaryIO, Final
+from typing import TYPE_CHECKING, Any, BinaryIO, Final
 
 import msgspec
 
@@ -55,6 +55,9 @@ from logs import foxglove as fg
 from logs._mcapio import McapFormatError, McapWriter, scan
 from swarm import keys as _keys
 from swarm import messages as _msgs
+
+if TYPE_CHECKING:
+    from swarm.config import Scenario
 
 __all__ = [
     "METADATA_NAME",
@@ -142,7 +145,7 @@ class RecordingWriter:
     start_ns: start time for the metadata record (epoch ns).
     """
 
-    def __init__(self, stream: BinaryIO, *, scenario: Any | None = None, swarm: str = "",
+    def __init__(self, stream: BinaryIO, *, scenario: Scenario | None = None, swarm: str = "",
                  derive: bool = True, start_ns: int | None = None,
                  chunk_size_bytes: int = 1 << 20,
                  extra_metadata: Mapping[str, str] | None = None) -> None:
@@ -543,7 +546,7 @@ def recover_main(argv: Sequence[str] | None = None) -> int:
 
 
 # ------------------------------------------------------------------------ simulations
-def write_simulation(result: Any, scenario: Any, path: str | os.PathLike[str], *,
+def write_simulation(result: Any, scenario: Scenario, path: str | os.PathLike[str], *,
                      start_ns: int | None = None, status_rate_hz: float = 5.0) -> int:
     """Write a batch simulation in the recording layout; returns the message count.
 
