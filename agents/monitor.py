@@ -501,21 +501,10 @@ def render(
     Rows that do not fit (many agents, many alarms) are summarised as ``... +k more``.
     """
     from rich.console import Group
-    from rich.table import Table
     from rich.text import Text
 
     snap = model.snapshot(now_s)
     agents, links, alarms = snap["agents"], snap["links"], snap["alarms"]
-    low = snap["min_margin_m"]
-    header = Text(no_wrap=True, overflow="ellipsis")
-    header.append(f"swarm {model.swarm}", style="bold")
-    alive = sum(1 for a in agents if a["alive"])
-    header.append(f"  agents {len(agents)} ({alive} alive)")
-    header.append(f"  links {snap['links_inside']}/{snap['links_total']} inside")
-    header.append("  min margin ")
-    header.append("-" if low is None else f"{low:.2f} m", style=_margin_style(low, model.near_m))
-    header.append(f"  msgs {snap['messages']}")
-
     # Height budget: header 1, two table headers 2, alarms title 1, footer 2 lines.
     fixed = 1 + 1 + 1 + 1 + 2
     room = max(3, height - fixed)
@@ -525,13 +514,45 @@ def render(
     n_agent_rows = min(len(agents), max(1, room - n_link_rows))
     n_link_rows = min(len(links), max(1, room - n_agent_rows))
 
+    keys_line = Text(no_wrap=True, overflow="ellipsis")
+    if prompt:
+        keys_line.append(prompt, style="bold reverse red")
+    else:
+        keys_line.append("keys: h hold  r resume  s start  l land  e e-stop  q quit", style="dim")
+    foot = Text(footer, no_wrap=True, overflow="ellipsis", style="cyan")
+    return Group(_header(model, snap), _agent_table(agents, n_agent_rows),
+                 _link_table(links, n_link_rows, near_m=model.near_m, bar_full_m=bar_full_m),
+                 *_alarm_lines(alarms, n_alarm_rows), keys_line, foot)
+
+
+def _header(model: MonitorModel, snap: dict[str, Any]) -> Any:
+    """The top line: swarm, agents alive, links inside, the lowest margin, messages."""
+    from rich.text import Text
+
+    agents, low = snap["agents"], snap["min_margin_m"]
+    header = Text(no_wrap=True, overflow="ellipsis")
+    header.append(f"swarm {model.swarm}", style="bold")
+    alive = sum(1 for a in agents if a["alive"])
+    header.append(f"  agents {len(agents)} ({alive} alive)")
+    header.append(f"  links {snap['links_inside']}/{snap['links_total']} inside")
+    header.append("  min margin ")
+    header.append("-" if low is None else f"{low:.2f} m", style=_margin_style(low, model.near_m))
+    header.append(f"  msgs {snap['messages']}")
+    return header
+
+
+def _agent_table(agents: list[dict[str, Any]], n_rows: int) -> Any:
+    """One row per agent (at most ``n_rows``): mode, armed, position, command, rates, ages."""
+    from rich.table import Table
+    from rich.text import Text
+
     at = Table(box=None, pad_edge=False, expand=False, padding=(0, 1), header_style="bold")
     for name, w in (
         ("agent", 8), ("mode", 6), ("arm", 3), ("pos m", 12), ("cmd m/s", 11), ("Hz pose/cmd", 11),
         ("age ms p/s/st", 13), ("reason", 22),
     ):
         at.add_column(name, width=w, no_wrap=True, overflow="ellipsis")
-    for a in _clip(agents, n_agent_rows, at, 8):
+    for a in _clip(agents, n_rows, at, 8):
         ages, rates = a["ages_s"], a["rates_hz"]
         mode = a["mode"] or "-"
         mode_style = {"track": "green", "hold": "yellow", "estop": "bold red"}.get(mode, "")
@@ -547,46 +568,53 @@ def render(
             f"{_fmt_age(ages['pose'])}/{_fmt_age(ages['status'])}/{_fmt_age(ages['state'])}",
             a["hold_reason"] or (a["vehicle_mode"] or ""),
         )
+    return at
+
+
+def _link_table(links: list[dict[str, Any]], n_rows: int, *, near_m: float,
+                bar_full_m: float) -> Any:
+    """One row per link (at most ``n_rows``): sector, the four margins as bars, inside."""
+    from rich.table import Table
+    from rich.text import Text
 
     lt = Table(box=None, pad_edge=False, expand=False, padding=(0, 1), header_style="bold")
     for name, w in (("link", 14), ("sec", 3), ("q1", 5), ("q2", 5), ("q3", 5), ("q4", 5),
                     ("min m", 6), ("in", 3), ("energy", 8)):
         lt.add_column(name, width=w, no_wrap=True, overflow="ellipsis")
-    for lk in _clip(links, n_link_rows, lt, 9):
+    for lk in _clip(links, n_rows, lt, 9):
         name = f"{lk['source']}>{lk['target']}"
         if not lk["reported"]:
             lt.add_row(name, "-", "", "", "", "", "-", Text("?", style="yellow"), "not reported")
             continue
         bars = [
-            Text(margin_bar(m, bar_full_m), style=_margin_style(m, model.near_m))
+            Text(margin_bar(m, bar_full_m), style=_margin_style(m, near_m))
             for m in lk["margins_m"]
         ]
         lt.add_row(
             name, str(lk["sector"]), *bars,
             Text(f"{lk['min_margin_m']:.2f}",
-                 style=_margin_style(lk["min_margin_m"], model.near_m)),
+                 style=_margin_style(lk["min_margin_m"], near_m)),
             Text("yes", style="green") if lk["inside_sector"] else Text("NO", style="bold red"),
             f"{lk['energy']:.3g}",
         )
+    return lt
 
-    alarm_lines: list[Any] = [Text(f"alarms ({len(alarms)})", style="bold")]
-    shown = alarms if len(alarms) <= n_alarm_rows else alarms[: max(0, n_alarm_rows - 1)]
+
+def _alarm_lines(alarms: list[dict[str, Any]], n_rows: int) -> list[Any]:
+    """The alarms' title and at most ``n_rows`` alarms (the rest counted)."""
+    from rich.text import Text
+
+    lines: list[Any] = [Text(f"alarms ({len(alarms)})", style="bold")]
+    shown = alarms if len(alarms) <= n_rows else alarms[: max(0, n_rows - 1)]
     for al in shown:
         style = "bold red" if al["level"] == "crit" else "yellow"
-        alarm_lines.append(Text(f" {al['level']:4} {al['text']}", style=style, no_wrap=True,
-                                overflow="ellipsis"))
+        lines.append(Text(f" {al['level']:4} {al['text']}", style=style, no_wrap=True,
+                          overflow="ellipsis"))
     if len(shown) < len(alarms):
-        alarm_lines.append(Text(f" ... +{len(alarms) - len(shown)} more", style="dim"))
+        lines.append(Text(f" ... +{len(alarms) - len(shown)} more", style="dim"))
     if not alarms:
-        alarm_lines.append(Text(" none", style="green"))
-
-    keys_line = Text(no_wrap=True, overflow="ellipsis")
-    if prompt:
-        keys_line.append(prompt, style="bold reverse red")
-    else:
-        keys_line.append("keys: h hold  r resume  s start  l land  e e-stop  q quit", style="dim")
-    foot = Text(footer, no_wrap=True, overflow="ellipsis", style="cyan")
-    return Group(header, at, lt, *alarm_lines, keys_line, foot)
+        lines.append(Text(" none", style="green"))
+    return lines
 
 
 def _clip(rows: list[dict[str, Any]], n: int, table: Any, ncols: int) -> Iterator[dict[str, Any]]:
