@@ -15,27 +15,6 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from conftest import free_port
-
-
-def free_udp_base(n: int) -> int:
-    """A base port with UDP base + 10k free for k < n (vehicle port layout)."""
-    for _ in range(50):
-        base = free_port(socket.SOCK_DGRAM)
-        socks = []
-        try:
-            for k in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + 10 * k))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free UDP port block")
-
 
 class Proc:
     """A ``python -m module`` child in its own process group, stdout/stderr to files."""

@@ -14,8 +14,9 @@ import time
 from pathlib import Path
 
 import pytest
-from _mavproc import Proc, Relay, StateWatch, Trace, free_udp_base, procs
+from _mavproc import Proc, Relay, StateWatch, Trace, procs
 
+from agents.launch.plan import free_udp_base
 from bridges._mav import PX4_MODES, mavlink2
 from swarm.bus import Bus, BusOptions
 from swarm.keys import agent_key, alive_key

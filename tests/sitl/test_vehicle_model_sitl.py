@@ -49,7 +49,9 @@ INSTANCE = 23
 def test_swarm_vehicles_respond_like_arducopter_sitl(tmp_path: Path) -> None:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "integration"))
     import _vel_response as vr
-    from _mavproc import Proc, free_udp_base, procs
+    from _mavproc import Proc, procs
+
+    from agents.launch.plan import free_udp_base
 
     seq = vr.sequence_check()
     sim_out: dict[str, object] = {}
