@@ -25,9 +25,12 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from logs.recorder import Recorder, RecordingWriter
 
 __all__ = ["main", "payloads"]
 
@@ -110,37 +113,77 @@ def _free_endpoint() -> str:
         return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
+class _Arrivals:
+    """Arrivals counted from zenoh's callback thread: how many, the first and the last
+    (perf_counter s); ``done`` once ``n`` came."""
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.count = 0
+        self.first_s = 0.0
+        self.last_s = 0.0
+        self.done = threading.Event()
+
+    def on_sample(self, _key: str, _payload: bytes) -> None:
+        now = time.perf_counter()
+        if self.count == 0:
+            self.first_s = now
+        self.count += 1
+        self.last_s = now
+        if self.count >= self.n:
+            self.done.set()
+
+
 def _run_raw(n: int, size: int, timeout_s: float) -> dict[str, Any]:
     from swarm import keys
     from swarm.bus import Bus, BusOptions
 
     ep = _free_endpoint()
-    count = [0]
-    first = [0.0]
-    last = [0.0]
-    done = threading.Event()
-
-    def on_sample(_key: str, _payload: bytes) -> None:
-        now = time.perf_counter()
-        if count[0] == 0:
-            first[0] = now
-        count[0] += 1
-        last[0] = now
-        if count[0] >= n:
-            done.set()
-
+    arrivals = _Arrivals(n)
     with Bus.open(BusOptions(listen=(ep,))) as bus:
-        bus.subscribe_raw(keys.swarm_glob(SWARM), on_sample)
+        bus.subscribe_raw(keys.swarm_glob(SWARM), arrivals.on_sample)
         child = _Child(ep, n, size)
         try:
             child.expect("ready", 60)
             child.send()
-            done.wait(timeout_s)
+            arrivals.done.wait(timeout_s)
         finally:
             child.stop()
-    dt = last[0] - first[0]
-    return {"msgs_per_s": (count[0] - 1) / dt if dt > 0 else 0.0, "received": count[0],
-            "lost": n - count[0]}
+    dt = arrivals.last_s - arrivals.first_s
+    return {"msgs_per_s": (arrivals.count - 1) / dt if dt > 0 else 0.0,
+            "received": arrivals.count, "lost": n - arrivals.count}
+
+
+class _FirstArrival:
+    """A sample callback that stamps its first call (perf_counter s) and passes every
+    call on to ``inner``."""
+
+    def __init__(self, inner: Callable[[str, bytes], None]) -> None:
+        self.inner = inner
+        self.first_s = 0.0
+
+    def __call__(self, key: str, payload: bytes) -> None:
+        if not self.first_s:
+            self.first_s = time.perf_counter()
+        self.inner(key, payload)
+
+
+class _RecordedWatch:
+    """Stops the recorder once it wrote ``n`` messages (or after ``timeout_s``);
+    ``end_s``: when it had them (perf_counter s; 0: never)."""
+
+    def __init__(self, writer: RecordingWriter, rec: Recorder, n: int, timeout_s: float) -> None:
+        self.writer, self.rec, self.n, self.timeout_s = writer, rec, n, timeout_s
+        self.end_s = 0.0
+
+    def run(self) -> None:
+        deadline = time.monotonic() + self.timeout_s
+        while time.monotonic() < deadline:
+            if self.writer.stats.total >= self.n:
+                self.end_s = time.perf_counter()
+                break
+            time.sleep(0.001)
+        self.rec.stop.set()
 
 
 def _run_recorder(n: int, size: int, timeout_s: float, path: Path) -> dict[str, Any]:
@@ -152,31 +195,14 @@ def _run_recorder(n: int, size: int, timeout_s: float, path: Path) -> dict[str, 
     with open(path, "wb") as f, Bus.open(BusOptions(listen=(ep,))) as bus:
         writer = RecordingWriter(f, swarm=SWARM)
         rec = Recorder(bus, SWARM, writer)
-        first = [0.0]
-        orig = rec._on_sample
-
-        def on_sample(key: str, payload: bytes) -> None:
-            if not first[0]:
-                first[0] = time.perf_counter()
-            orig(key, payload)
-
-        rec._on_sample = on_sample  # type: ignore[method-assign]  # stamp the first arrival
+        stamp = _FirstArrival(rec._on_sample)
+        rec._on_sample = stamp  # type: ignore[method-assign]  # stamp the first arrival
         rec.start()
         child = _Child(ep, n, size)
-        end = [0.0]
-
-        def watch() -> None:
-            deadline = time.monotonic() + timeout_s
-            while time.monotonic() < deadline:
-                if writer.stats.total >= n:
-                    end[0] = time.perf_counter()
-                    break
-                time.sleep(0.001)
-            rec.stop.set()
-
+        watch = _RecordedWatch(writer, rec, n, timeout_s)
         try:
             child.expect("ready", 60)
-            watcher = threading.Thread(target=watch, name="bench-watch", daemon=True)
+            watcher = threading.Thread(target=watch.run, name="bench-watch", daemon=True)
             child.send()
             watcher.start()
             rec.run()
@@ -189,7 +215,7 @@ def _run_recorder(n: int, size: int, timeout_s: float, path: Path) -> dict[str, 
         stored = sum(n_ for cid, n_ in (r.statistics.channel_message_counts.items()
                                         if r.statistics else [])
                      if not r.channels[cid].topic.startswith("/"))
-    dt = (end[0] or time.perf_counter()) - first[0]
+    dt = (watch.end_s or time.perf_counter()) - stamp.first_s
     return {"msgs_per_s": writer.stats.total / dt if dt > 0 else 0.0, "recorded": stored,
             "lost": n - stored, "file_bytes": path.stat().st_size}
 
