@@ -1,8 +1,9 @@
 """The pure core imports numpy and the standard library only (DESIGN.md, API.md).
 
-swarm/fov.py, control.py, topology.py, sim.py and errors.py are parsed with ``ast`` (not imported, so a
-forbidden import cannot hide behind a failing import). Allowed: ``__future__``, the standard
-library (``sys.stdlib_module_names``), numpy, and these modules among themselves. Also
+swarm/fov.py, control.py, topology.py, sim.py and errors.py are parsed with ``ast`` (not
+imported, so a forbidden import cannot hide behind a failing import). Allowed:
+``__future__``, the standard library (``sys.stdlib_module_names``), numpy, and these
+modules among themselves. Also
 checked: no clocks (``time``), no ``logging``, no ``print`` — time comes in as an argument.
 """
 
