@@ -13,7 +13,7 @@ import logging
 import math
 import time
 from collections.abc import Callable, Generator, Sequence
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Final
 
 from bridges._mav import (
     COPTER_MODES,
@@ -24,6 +24,7 @@ from bridges._mav import (
     mavlink2,
     result_name,
 )
+from bridges._mav_px4 import Px4Setpoints
 from bridges._mav_telemetry import AutopilotTelemetry
 from bridges._mav_watchdog import Watchdog
 from swarm.errors import SwarmError
@@ -37,6 +38,8 @@ __all__ = ["STEP", "BridgeError", "CommandError", "Sequencer"]
 
 R = mavlink2
 STEP = Generator[None, None, Any]  # a sequencer step: resumed once per loop turn
+#: PX4: how long a denied arming is retried, s (see Sequencer._px4_arm)
+PX4_ARM_RETRY_S: Final[float] = 20.0
 
 
 class BridgeError(SwarmError, RuntimeError):
@@ -61,16 +64,18 @@ class Sequencer:
     """Commands to the autopilot and the start-up sequence, as steps.
 
     ``command_long(command, params, confirmation)`` sends one COMMAND_LONG to the
-    autopilot; ``start_stream()`` starts the setpoint stream.
+    autopilot; ``start_stream()`` starts the setpoint stream; ``px4``: PX4's setpoint
+    shaping (its take-off climb is set here).
     """
 
     def __init__(self, config: BridgeConfig, autopilot: AutopilotTelemetry, watchdog: Watchdog,
                  counters: LinkCounters, *,
                  command_long: Callable[[int, Sequence[float], int], None],
-                 start_stream: Callable[[], None]) -> None:
+                 start_stream: Callable[[], None], px4: Px4Setpoints) -> None:
         self.cfg = config
         self.ap = autopilot
         self.watchdog = watchdog
+        self.px4 = px4
         self.counters = counters
         self._command_long = command_long
         self._start_stream = start_stream
@@ -161,6 +166,11 @@ class Sequencer:
             yield
         log.info("%s: EKF ready", cfg.agent_id)
         if self.ap.autopilot == "px4":
+            while self.ap.tel.prearm_ok is False:
+                if time.monotonic() > end:
+                    raise BridgeError(f"PX4's pre-arm checks still failing after "
+                                      f"{cfg.ekf_timeout_s:g} s ({self.detail()})")
+                yield
             yield from self._px4_takeoff()
         else:
             yield from self._ardupilot_takeoff()
@@ -217,18 +227,42 @@ class Sequencer:
         self._start_stream()
 
     def _px4_takeoff(self) -> STEP:
+        """PX4 as its users fly OFFBOARD: setpoints first, then OFFBOARD, arm, climb.
+
+        The climb is velocity setpoints (the mask the whole flight uses, yaw held: the
+        copter turns to the scenario's yaw on the way up; SIH boots facing north), shaped
+        by :class:`bridges._mav_px4.Px4Setpoints`. A restarted bridge that finds its
+        copter armed and airborne takes OFFBOARD again and climbs no further."""
         cfg = self.cfg
         self.watchdog.override = (0.0, 0.0, 0.0)
         self._start_stream()  # PX4 refuses OFFBOARD without a live stream
         yield from self.wait(cfg.prestream_s)
         yield from self.set_mode("GUIDED")
-        yield from self.command(R.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,))
-        log.info("%s: armed", cfg.agent_id)
-        if cfg.takeoff_alt_m is not None:
-            self.watchdog.override = (0.0, 0.0, cfg.climb_mps)
-            yield from self._wait_altitude(cfg.takeoff_alt_m - 0.1)
+        airborne = self.ap.tel.armed and (self.ap.altitude() or 0.0) > 0.5
+        yield from self._px4_arm()
+        if cfg.takeoff_alt_m is not None and not airborne:
+            self.px4.climb_to = cfg.takeoff_alt_m
+            try:
+                yield from self._wait_altitude(cfg.takeoff_alt_m - 0.1)
+            finally:
+                self.px4.climb_to = None
         # the watchdog counts from the end of take-off
         self.watchdog.end_override(time.monotonic())
+
+    def _px4_arm(self) -> STEP:
+        """Arm; a denial within PX4_ARM_RETRY_S is retried every second (PX4 denies while
+        a pre-arm check flickers, e.g. "horizontal velocity unstable" on a busy machine)."""
+        end = time.monotonic() + PX4_ARM_RETRY_S
+        while True:
+            try:
+                yield from self.command(R.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,))
+                break
+            except CommandError as err:
+                if err.result != R.MAV_RESULT_DENIED or time.monotonic() > end:
+                    raise
+                log.warning("%s: %s; arming again in 1 s", self.cfg.agent_id, err)
+                yield from self.wait(1.0)
+        log.info("%s: armed", self.cfg.agent_id)
 
     def _wait_altitude(self, alt_m: float) -> STEP:
         end = time.monotonic() + 30.0 + alt_m / 0.5

@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING, Any
 from bridges._mav import (
     LinkCounters,
     copter_mode_name,
+    ekf_ready,
     geodetic_to_enu,
     mavlink2,
     ned_to_enu,
@@ -61,6 +62,10 @@ class Telemetry:
     battery_v: float | None = None
     battery_pct: float | None = None
     ekf_flags: int | None = None
+    #: the autopilot's own pre-arm checks (SYS_STATUS health bit PREARM_CHECK; None: not
+    #: reported). PX4 sets it with "Ready for takeoff"; its EKF flags say ready earlier,
+    #: while its velocity estimate may still be settling ("horizontal velocity unstable")
+    prearm_ok: bool | None = None
     heartbeat_mono: float | None = None
     statustext: str = ""
     #: when the autopilot measured lat/lon/alt (our wall clock, ns), see bridges.mavlink
@@ -108,12 +113,17 @@ class AutopilotTelemetry:
             mv, pct = msg.voltage_battery, msg.battery_remaining
             self.tel.battery_v = mv / 1000.0 if mv != 65535 else None
             self.tel.battery_pct = float(pct) if pct >= 0 else None
+            prearm = R.MAV_SYS_STATUS_PREARM_CHECK
+            self.tel.prearm_ok = (None if not msg.onboard_control_sensors_present & prearm
+                                  else bool(msg.onboard_control_sensors_health & prearm))
         elif kind in ("EKF_STATUS_REPORT", "ESTIMATOR_STATUS"):
             self.tel.ekf_flags = int(msg.flags)
         elif kind == "STATUSTEXT":
             text = msg.text.rstrip("\x00") if isinstance(msg.text, str) else str(msg.text)
             self.tel.statustext = text
-            log.info("%s autopilot: %s", self.agent_id, text)
+            # warnings and worse (PX4's failsafe reasons, pre-arm failures) reach the log
+            level = logging.WARNING if msg.severity <= R.MAV_SEVERITY_WARNING else logging.INFO
+            log.log(level, "%s autopilot: %s", self.agent_id, text)
         return False
 
     def _heartbeat(self, msg: Any, src: tuple[int, int]) -> None:
@@ -193,4 +203,5 @@ class AutopilotTelemetry:
             link_lost=counters.lost, link_received=counters.received,
             rejected_signing=counters.rejected_signing, malformed=counters.malformed,
             watchdog=watchdog,
+            ekf_ok=None if t.ekf_flags is None else ekf_ready(t.ekf_flags),
         )

@@ -15,8 +15,10 @@ the MAV_RESULT and the autopilot's last STATUSTEXT):
    carries little else until asked.
 3. With ``--arm``: the EKF gate (those status flags show an absolute horizontal position),
    then ArduPilot: GUIDED, arm, MAV_CMD_NAV_TAKEOFF (``--takeoff``, within DISARM_DELAY),
-   wait for the altitude; PX4: stream setpoints (> 2 Hz) for >= 1.2 s, OFFBOARD (custom
-   main mode 6), arm, climb by velocity to ``--takeoff``.
+   wait for the altitude; PX4: PX4's pre-arm checks (SYS_STATUS PREARM_CHECK, when it
+   reports them), stream setpoints (> 2 Hz) for >= 1.2 s, OFFBOARD (custom main mode 6),
+   arm (a denial retried for PX4_ARM_RETRY_S), climb by velocity to ``--takeoff``, the
+   scenario's yaw held.
 4. Streaming: SET_POSITION_TARGET_LOCAL_NED in MAV_FRAME_LOCAL_NED at ``--rate`` Hz on a
    deadline schedule, from the latest ``cmd``: ENU -> NED (north = y, east = x, down =
    -z) with a held yaw (type_mask 0x09C7, yaw_ned = pi/2 - the scenario's yaw) or
@@ -31,7 +33,11 @@ holds or lands on its own (``watchdog = "failsafe:<action>"``, latched). Before 
 ``cmd`` the clock starts when streaming starts.
 
 Controls on ``swarm/<swarm>/ctl``: ``land`` -> LAND; ``emergency_stop`` -> zero velocity at
-once, then LAND (latched). We do not force-disarm: that would drop the drone from the
+once, then LAND (latched); on PX4 also ``hold`` -> Hold (AUTO.LOITER; the stream goes on)
+and ``resume`` -> OFFBOARD (elsewhere the agents' zero-velocity hold is the hold). On PX4
+LAND is AUTO.LAND and LOITER AUTO.LOITER; a zero velocity is sent as a hold of the
+position where it began (velocity-only OFFBOARD setpoints hold no position on PX4,
+:mod:`bridges._mav_px4`). We do not force-disarm: that would drop the drone from the
 sky; an operator who must cut the motors does it on the RC link.
 
 Published: ``VehicleState`` on ``swarm/<swarm>/<id>/state`` (latest-wins) right after each
@@ -73,6 +79,7 @@ from bridges._mav import (
     parse_datagram,
     yaw_enu_to_ned,
 )
+from bridges._mav_px4 import Px4Setpoints
 from bridges._mav_sequence import STEP, BridgeError, CommandError, Sequencer
 from bridges._mav_telemetry import AutopilotTelemetry
 from bridges._mav_watchdog import Watchdog
@@ -177,7 +184,8 @@ class MavlinkBridge:
 
     Its parts, each with one job: ``telemetry`` (:class:`AutopilotTelemetry`: the
     autopilot found, its telemetry and ACKs -> VehicleState), ``guard``
-    (:class:`Watchdog`: cmd freshness -> setpoint or failsafe) and ``sequencer``
+    (:class:`Watchdog`: cmd freshness -> setpoint or failsafe), ``px4``
+    (:class:`Px4Setpoints`: PX4's climb and zero-velocity hold) and ``sequencer``
     (:class:`Sequencer`: commands and the start-up); this class does the I/O and the
     schedule (setpoints, heartbeat, states).
     """
@@ -204,14 +212,16 @@ class MavlinkBridge:
         self.counters = LinkCounters()
         self.telemetry = AutopilotTelemetry(config.agent_id)
         self.guard = Watchdog(config)
+        self.px4 = Px4Setpoints(config.climb_mps)
         self.sequencer = Sequencer(config, self.telemetry, self.guard, self.counters,
                                    command_long=self._command_long,
-                                   start_stream=self._start_stream)
+                                   start_stream=self._start_stream, px4=self.px4)
         self._t_start = time.monotonic()
         self.streaming = False
         self._task: STEP | None = None  # the start-up sequence
         self._side_task: STEP | None = None  # a mode change (LAND, failsafe)
         self._new_position = False  # a GLOBAL_POSITION_INT not yet published in a state
+        self._held = False  # PX4: a ctl hold put it in AUTO.LOITER (resume: OFFBOARD)
 
     @property
     def target(self) -> tuple[int, int] | None:
@@ -245,6 +255,9 @@ class MavlinkBridge:
                 self._control(item.action)
 
     def _control(self, action: str) -> None:
+        if self.telemetry.autopilot == "px4" and action in ("hold", "resume"):
+            self._px4_hold_mode(action == "hold")
+            return
         if not self.guard.control(action):
             return
         log.warning("%s: control %s -> LAND", self.cfg.agent_id, action)
@@ -255,6 +268,19 @@ class MavlinkBridge:
             self._send_setpoint((0.0, 0.0, 0.0))  # zero velocity now, before the LAND
         self.streaming = False
         self._side_task = self.sequencer.set_mode("LAND")
+
+    def _px4_hold_mode(self, hold: bool) -> None:
+        """PX4: ``hold`` -> Hold (AUTO.LOITER), ``resume`` -> OFFBOARD again. Only after
+        take-off and before a land; the setpoint stream goes on meanwhile (the agents'
+        zero-velocity hold), so OFFBOARD can be taken back at once."""
+        if self._task is not None or self.guard.latched is not None or not self.streaming:
+            return
+        if hold == self._held:
+            return
+        self._held = hold
+        log.warning("%s: control %s -> %s", self.cfg.agent_id, "hold" if hold else "resume",
+                    "AUTO.LOITER" if hold else "OFFBOARD")
+        self._side_task = self.sequencer.set_mode("LOITER" if hold else "GUIDED")
 
     # ------------------------------------------------------------ MAVLink I/O
     def _poll(self, timeout_s: float) -> None:
@@ -336,6 +362,8 @@ class MavlinkBridge:
         vel, mode = self.guard.velocity(now)
         if mode is not None:
             self._side_task = self.sequencer.set_mode(mode)
+        if vel is not None and self.telemetry.autopilot == "px4":
+            return self.px4.shape(vel, self.telemetry.tel.local_pos_m)
         return vel
 
     def vehicle_state(self, seq: int) -> VehicleState:

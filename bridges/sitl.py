@@ -51,6 +51,7 @@ dynamics, where the simulators subtract ``rejection × w`` from the velocity dir
 
 from __future__ import annotations
 
+import abc
 import contextlib
 import fcntl
 import math
@@ -59,7 +60,7 @@ import random
 import socket
 import tempfile
 import time
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any, Final
@@ -74,11 +75,15 @@ __all__ = [
     "DEFAULTS_NAME",
     "MAX_INSTANCES",
     "SITL_ENV",
+    "ArduCopterSitl",
+    "Backend",
     "Home",
     "InstanceLease",
     "SitlError",
     "SitlSpec",
+    "backend_named",
     "compass_heading_deg",
+    "hil_state_truth",
     "home_of",
     "instance_ports",
     "lease_instances",
@@ -110,25 +115,36 @@ _UDP_PORTS: Final[tuple[int, ...]] = (5500, 5501, 5502, 5503, 5504, 5505)
 READY_WORDS: Final[tuple[str, ...]] = ("Waiting for connection", "SERIAL0 on TCP port")
 
 
+#: (TCP ports, UDP ports) an instance number binds.
+PortsOf = Callable[[int], tuple[tuple[int, ...], tuple[int, ...]]]
+_ARDU_PORTS_TEXT: Final[str] = "their TCP 5760/5762/5763 + 10 N or UDP 5500-5505 + 10 N ports"
+
+
 class SitlError(SwarmError, ValueError):
     """Bad SITL set-up (binary, defaults file, heading, instances); names what is wrong."""
 
 
 # ---------------------------------------------------------------- binary and defaults
+def flag_or_env(flag: str | None, flag_name: str, env_name: str,
+                env: Mapping[str, str] | None, missing: str) -> tuple[str, Path]:
+    """(where it came from, the path): the flag's value if given, else the environment
+    variable's (``env``: os.environ if None); SitlError ``missing`` when neither is set."""
+    env = os.environ if env is None else env
+    if flag:
+        return flag_name, Path(flag).expanduser()
+    if env.get(env_name):
+        return env_name, Path(env[env_name]).expanduser()
+    raise SitlError(f"{missing} (neither is set)")
+
+
 def resolve_binary(flag: str | None, env: Mapping[str, str] | None = None) -> Path:
     """The SITL binary: ``--sitl-binary`` if given, else ``$SWARM_SITL_ARDUCOPTER``.
 
     Raises SitlError naming the flag and the variable when neither is set, or when the
     file does not exist or is not executable."""
-    env = os.environ if env is None else env
-    if flag:
-        where, value = "--sitl-binary", flag
-    elif env.get(SITL_ENV):
-        where, value = SITL_ENV, env[SITL_ENV]
-    else:
-        raise SitlError("--autopilot arducopter-sitl needs the ArduCopter SITL binary: give "
-                        f"--sitl-binary PATH or set {SITL_ENV} (neither is set)")
-    path = Path(value).expanduser()
+    where, path = flag_or_env(flag, "--sitl-binary", SITL_ENV, env,
+                              "--autopilot arducopter-sitl needs the ArduCopter SITL binary: "
+                              f"give --sitl-binary PATH or set {SITL_ENV}")
     if not path.is_file():
         raise SitlError(f"{where}: no such file {str(path)!r} (the ArduCopter SITL binary; "
                         f"give --sitl-binary PATH or set {SITL_ENV})")
@@ -205,12 +221,13 @@ def instance_ports(instance: int) -> tuple[tuple[int, ...], tuple[int, ...]]:
     return tuple(p + off for p in _TCP_PORTS), tuple(p + off for p in _UDP_PORTS)
 
 
-def _ports_free(instance: int) -> bool:
-    """True when every port of ``instance`` can be bound on all interfaces now (SITL
-    binds 0.0.0.0, so a port taken on any address counts as taken)."""
-    tcp, udp = instance_ports(instance)
-    for kind, ports in ((socket.SOCK_STREAM, tcp), (socket.SOCK_DGRAM, udp)):
-        for port in ports:
+def _ports_free(instance: int, ports: PortsOf | None = None) -> bool:
+    """True when every port of ``instance`` (``ports(instance)``: (TCP, UDP), default
+    ArduCopter's :func:`instance_ports`) can be bound on all interfaces now (SITL binds
+    0.0.0.0, so a port taken on any address counts as taken)."""
+    tcp, udp = (ports or instance_ports)(instance)
+    for kind, numbers in ((socket.SOCK_STREAM, tcp), (socket.SOCK_DGRAM, udp)):
+        for port in numbers:
             with socket.socket(socket.AF_INET, kind) as sock:
                 try:
                     sock.bind(("0.0.0.0", port))
@@ -249,36 +266,42 @@ def default_lock_dir() -> Path:
     return Path(tempfile.gettempdir()) / "fovswarm-sitl-instances"
 
 
-def lease_instances(count: int, *, limit: int = MAX_INSTANCES, lock_dir: Path | None = None,
-                    rng: random.Random | None = None,
-                    exclude: Iterable[int] = ()) -> InstanceLease:
-    """Pick ``count`` instance numbers in [0, limit) whose ports are free and whose lock
-    files no one else holds, scanning from a random start (so that parallel launches
-    try different numbers first).
+def lease_instances(count: int, *, limit: int = MAX_INSTANCES, first: int = 0,
+                    lock_dir: Path | None = None, rng: random.Random | None = None,
+                    exclude: Iterable[int] = (), ports: PortsOf | None = None,
+                    prefix: str = "instance", ports_text: str = _ARDU_PORTS_TEXT,
+                    ) -> InstanceLease:
+    """Pick ``count`` instance numbers in [first, limit) whose ports (``ports(n)``: (TCP,
+    UDP); default ArduCopter's) are free and whose lock files (``<prefix>-<n>.lock``: one
+    namespace per SITL flavour) no one else holds, scanning from a random start (so that
+    parallel launches try different numbers first).
 
-    Raises SitlError when fewer than ``count`` are free (naming how many were)."""
+    Raises SitlError when fewer than ``count`` are free (naming how many were and, through
+    ``ports_text``, which ports they need)."""
+    span = limit - first
     if count < 1:
         raise SitlError(f"need at least one SITL instance, got {count}")
-    if count > limit:
-        raise SitlError(f"{count} UAVs but only {limit} SITL instance numbers (0-{limit - 1})")
+    if count > span:
+        raise SitlError(f"{count} UAVs but only {span} SITL instance numbers "
+                        f"({first}-{limit - 1})")
     lock_dir = default_lock_dir() if lock_dir is None else Path(lock_dir)
     lock_dir.mkdir(parents=True, exist_ok=True)
     rng = rng or random.Random()
     skip = {int(i) for i in exclude}
-    start = rng.randrange(limit)
+    start = rng.randrange(span)
     got: list[int] = []
     files: list[IO[bytes]] = []
-    for k in range(limit):
-        n = (start + k) % limit
+    for k in range(span):
+        n = first + (start + k) % span
         if n in skip:
             continue
-        f = open(lock_dir / f"instance-{n}.lock", "wb")  # noqa: SIM115 - kept for the lease
+        f = open(lock_dir / f"{prefix}-{n}.lock", "wb")  # noqa: SIM115 - kept for the lease
         try:
             fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
             f.close()
             continue
-        if not _ports_free(n):
+        if not _ports_free(n, ports):
             fcntl.flock(f, fcntl.LOCK_UN)
             f.close()
             continue
@@ -288,8 +311,8 @@ def lease_instances(count: int, *, limit: int = MAX_INSTANCES, lock_dir: Path | 
             return InstanceLease(got, files)
     InstanceLease(got, files).release()
     raise SitlError(f"only {len(got)} of the {count} SITL instances needed are free among "
-                    f"0-{limit - 1} (their TCP 5760/5762/5763 + 10 N or UDP 5500-5505 + 10 N "
-                    "ports are in use, or another swarm up holds them)")
+                    f"{first}-{limit - 1} ({ports_text} are in use, or another swarm up "
+                    "holds them)")
 
 
 # ---------------------------------------------------------------- wind and parm files
@@ -365,6 +388,14 @@ class SitlSpec:
                 "--defaults", ",".join(files), "-I", str(self.instance),
                 "--sysid", str(self.sysid), "--home", self.home.arg(), "--wipe"]
 
+    def env(self) -> dict[str, str] | None:
+        """The SITL's environment (None: this process's)."""
+        return None
+
+    def prepare(self) -> None:
+        """Create ``workdir`` and the files the SITL reads at start."""
+        self.write_parm()
+
     def write_parm(self) -> Path:
         """Create ``workdir`` and write this instance's parameter file into it."""
         self.workdir.mkdir(parents=True, exist_ok=True)
@@ -375,6 +406,19 @@ class SitlSpec:
         return self.parm_path
 
 
+def check_instances(scenario: Scenario, instances: Sequence[int], what: str,
+                    ) -> tuple[float, float, float]:
+    """One distinct instance number per UAV of ``scenario`` (SitlError naming ``what``,
+    the flavour, if not); returns the scenario's geodetic origin (lat deg, lon deg,
+    alt m)."""
+    n = len(scenario.agents)
+    if len(instances) != n:
+        raise SitlError(f"{n} UAVs but {len(instances)} {what} instances")
+    if len(set(instances)) != len(instances):
+        raise SitlError(f"{what} instance numbers repeat: {list(instances)}")
+    return (scenario.origin.lat_deg, scenario.origin.lon_deg, scenario.origin.alt_m)
+
+
 def plan_instances(scenario: Scenario, *, binary: Path, defaults: Path | None,
                    instances: Sequence[int], run_dir: Path,
                    heading_deg: float | None = None) -> list[SitlSpec]:
@@ -382,11 +426,7 @@ def plan_instances(scenario: Scenario, *, binary: Path, defaults: Path | None,
     ``instances[k]``, home at its start position, facing ``heading_deg`` (compass, every
     UAV) or its scenario yaw (None), in ``run_dir/sitl/<agent>/``."""
     agents = scenario.agents
-    if len(instances) != len(agents):
-        raise SitlError(f"{len(agents)} UAVs but {len(instances)} SITL instances")
-    if len(set(instances)) != len(instances):
-        raise SitlError(f"SITL instance numbers repeat: {list(instances)}")
-    origin = (scenario.origin.lat_deg, scenario.origin.lon_deg, scenario.origin.alt_m)
+    origin = check_instances(scenario, instances, "SITL")
     params = tuple(wind_params(scenario.wind).items())
     return [
         SitlSpec(agent=a.id, index=k, instance=int(instances[k]),
@@ -402,11 +442,100 @@ def ready_line(line: str) -> bool:
     return any(word in line for word in READY_WORDS)
 
 
+# ---------------------------------------------------------------- the SITL flavours
+class Backend(abc.ABC):
+    """One SITL flavour of ``swarm up --autopilot``: what the launcher needs of it.
+
+    An implementation gives the instance numbers it may use and the ports each binds
+    (:meth:`instance_ports`, for :meth:`lease`), one spec per UAV (:meth:`plan`: an object
+    with ``agent``, ``instance``, ``workdir``, ``bridge_url``, ``argv()``, ``env()`` and
+    ``prepare()``), the log line that says an instance is up (:meth:`ready_line`) and the
+    link to its simulator's ground truth (:meth:`truth_link`, for ``swarm sitl-tags``).
+    :class:`ArduCopterSitl` here, :class:`bridges.px4_sih.Px4Sih` for PX4.
+    """
+
+    name: str = ""  # the --autopilot word
+    label: str = ""  # for messages
+    first_instance: int = 0
+    limit: int = MAX_INSTANCES
+    lock_prefix: str = "instance"
+    ports_text: str = _ARDU_PORTS_TEXT
+    ready_what: str = "did not come up"
+
+    @abc.abstractmethod
+    def instance_ports(self, instance: int) -> tuple[tuple[int, ...], tuple[int, ...]]:
+        """(TCP ports, UDP ports) instance number ``instance`` binds."""
+
+    def lease(self, count: int, *, lock_dir: Path | None = None) -> InstanceLease:
+        return lease_instances(count, first=self.first_instance, limit=self.limit,
+                               lock_dir=lock_dir, ports=self.instance_ports,
+                               prefix=self.lock_prefix, ports_text=self.ports_text)
+
+    @abc.abstractmethod
+    def plan(self, scenario: Any, *, instances: Sequence[int], run_dir: Path) -> list[Any]:
+        """One spec per UAV of ``scenario`` on ``instances``, under ``run_dir``."""
+
+    @abc.abstractmethod
+    def ready_line(self, line: str) -> bool:
+        """Whether an instance's log line says it is up."""
+
+    @abc.abstractmethod
+    def truth_link(self, *, index: int, agent: str, instance: int, host: str,
+                   origin: tuple[float, float, float], rate_hz: float) -> TruthLink:
+        """The link to instance ``instance``'s simulated ground truth."""
+
+
+class ArduCopterSitl(Backend):
+    """ArduCopter's SITL (``--autopilot arducopter-sitl``): see the module docstring."""
+
+    name = "arducopter-sitl"
+    label = "ArduCopter SITL"
+    ready_what = "did not listen on its SERIAL0 port"
+
+    def __init__(self, binary: Path | None = None, defaults: Path | None = None,
+                 heading_deg: float | None = None) -> None:
+        self.binary = binary
+        self.defaults = defaults
+        self.heading_deg = heading_deg
+
+    def instance_ports(self, instance: int) -> tuple[tuple[int, ...], tuple[int, ...]]:
+        return instance_ports(instance)
+
+    def plan(self, scenario: Any, *, instances: Sequence[int], run_dir: Path) -> list[Any]:
+        if self.binary is None:
+            raise SitlError("ArduCopter SITL: no binary resolved")
+        return list(plan_instances(scenario, binary=self.binary, defaults=self.defaults,
+                                   instances=instances, run_dir=run_dir,
+                                   heading_deg=self.heading_deg))
+
+    def ready_line(self, line: str) -> bool:
+        return ready_line(line)
+
+    def truth_link(self, *, index: int, agent: str, instance: int, host: str,
+                   origin: tuple[float, float, float], rate_hz: float) -> TruthLink:
+        return TruthLink(index=index, agent=agent, host=host, port=serial_port(instance, 1),
+                         origin=origin, rate_hz=rate_hz)
+
+
+def backend_named(name: str, **options: Any) -> Backend:
+    """The :class:`Backend` for an ``--autopilot`` word (SitlError for an unknown one)."""
+    if name == ArduCopterSitl.name:
+        return ArduCopterSitl(**options)
+    from bridges.px4_sih import Px4Sih
+
+    if name == Px4Sih.name:
+        return Px4Sih(**options)
+    raise SitlError(f"no SITL back-end {name!r} (known: {ArduCopterSitl.name}, {Px4Sih.name})")
+
+
 # ---------------------------------------------------------------- ground-truth UWB tags
 #: SIM_STATE (108): the simulator's true position (lat_int/lon_int degE7, alt m AMSL) and
 #: velocity (vn, ve, vd m/s): one message has all a tag needs (SIMSTATE, 164, has no
 #: altitude and no velocity).
 SIM_STATE_ID: Final[int] = 108
+#: HIL_STATE_QUATERNION (115): PX4 SIH's true state on its display link (lat/lon degE7,
+#: alt mm AMSL, vx/vy/vz cm/s NED), see bridges/px4_sih.py.
+HIL_STATE_QUATERNION_ID: Final[int] = 115
 #: A tag sample is skipped (not published) when its instance's last truth is older than
 #: this at the slot: the tag would report a position it cannot know.
 MAX_TRUTH_AGE_S: Final[float] = 0.25
@@ -433,18 +562,33 @@ def sim_state_latlon_deg(msg: Any) -> tuple[float, float]:
     return lat, lon
 
 
-class _SockWriter:
-    """File-like sink for pymavlink: writes each packed packet to a TCP socket."""
+def hil_state_truth(msg: Any) -> tuple[float, float, float, tuple[float, float, float]]:
+    """(lat deg, lon deg, alt m AMSL, velocity (3,) ENU m/s) of a HIL_STATE_QUATERNION:
+    lat/lon are degE7, alt mm, vx/vy/vz cm/s north/east/down (MAVLink's definition; PX4
+    SIH fills them from its ground truth)."""
+    vel = (float(msg.vy) / 100.0, float(msg.vx) / 100.0, -float(msg.vz) / 100.0)
+    return int(msg.lat) * 1e-7, int(msg.lon) * 1e-7, int(msg.alt) / 1000.0, vel
 
-    def __init__(self, sock: socket.socket) -> None:
+
+class _SockWriter:
+    """File-like sink for pymavlink: writes each packed packet to a TCP socket, or with
+    ``peer`` as one UDP datagram to it."""
+
+    def __init__(self, sock: socket.socket, peer: tuple[str, int] | None = None) -> None:
         self.sock = sock
+        self.peer = peer
 
     def write(self, buf: bytes) -> None:
-        self.sock.sendall(buf)
+        if self.peer is None:
+            self.sock.sendall(buf)
+        else:
+            self.sock.sendto(buf, self.peer)
 
 
 class SitlLink:
-    """A MAVLink client on one TCP serial port of one SITL instance.
+    """A MAVLink client on one link of one SITL instance: a TCP serial port (ArduCopter,
+    ``transport="tcp"``) or a UDP link (PX4, ``transport="udp"``: we bind ``port``, where
+    PX4 sends, and send to ``peer_port``, where it listens).
 
     :meth:`try_connect` retries without blocking for long (SERIAL1/2 open only once a
     bridge is on SERIAL0); :meth:`read` parses what arrived (robust parsing: a bad packet
@@ -455,9 +599,14 @@ class SitlLink:
     """
 
     def __init__(self, *, index: int, agent: str, host: str, port: int,
-                 source_system: int = 254, source_component: int = 190) -> None:
+                 source_system: int = 254, source_component: int = 190,
+                 transport: str = "tcp", peer_port: int | None = None) -> None:
         from bridges._mav import LinkCounters, mavlink2
 
+        if transport not in ("tcp", "udp") or (transport == "udp") != (peer_port is not None):
+            raise SitlError(f"SITL link: transport {transport!r} with peer port {peer_port}")
+        self.transport = transport
+        self.peer_port = peer_port
         self.index = index
         self.agent = agent
         self.host = host
@@ -478,14 +627,26 @@ class SitlLink:
         if now_mono < self._next_try_mono:
             return False
         self._next_try_mono = now_mono + _RETRY_S
-        try:
-            sock = socket.create_connection((self.host, self.port), timeout=0.5)
-        except OSError:
-            return False
-        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        peer: tuple[str, int] | None = None
+        if self.transport == "udp":
+            assert self.peer_port is not None
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            try:
+                sock.bind((self.host, self.port))
+            except OSError as err:
+                sock.close()
+                self.errors.append(f"bind udp {self.host}:{self.port}: {err}")
+                return False
+            peer = (self.host, self.peer_port)
+        else:
+            try:
+                sock = socket.create_connection((self.host, self.port), timeout=0.5)
+            except OSError:
+                return False
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         sock.setblocking(False)
         self.sock = sock
-        self.mav = self._mavlink2.MAVLink(_SockWriter(sock), *self.source)
+        self.mav = self._mavlink2.MAVLink(_SockWriter(sock, peer), *self.source)
         self.mav.robust_parsing = True
         return True
 
@@ -514,31 +675,40 @@ class SitlLink:
         """Periodic requests (none here)."""
 
     def read(self) -> None:
-        """Read what the socket has and handle each message (arrival = now)."""
-        if self.sock is None:
-            return
+        """Read what the socket has and handle each message (arrival = now). UDP: every
+        datagram queued (bounded), one ``recv`` each: reading one per wake-up let a
+        backlog of seconds build up on a loaded machine (PX4 round trips of 1.8 s)."""
+        for _ in range(1 if self.transport == "tcp" else 256):
+            if self.sock is None or not self._read_once():
+                return
+
+    def _read_once(self) -> bool:
+        """One ``recv``; False when nothing was there (or the link dropped)."""
+        assert self.sock is not None
         try:
             data = self.sock.recv(65536)
         except (BlockingIOError, InterruptedError):
-            return
+            return False
         except OSError as err:
             self._drop(f"recv: {err}")
-            return
+            return False
         arrival_ns = time.monotonic_ns()
         if not data:
-            self._drop("SITL closed the connection")
-            return
+            if self.transport == "tcp":
+                self._drop("SITL closed the connection")
+            return False
         try:
             msgs = self.mav.parse_buffer(data) or []
         except (self._mavlink2.MAVError, ValueError, IndexError, TypeError):
             self.counters.malformed += 1
-            return
+            return True
         for msg in msgs:
             if self.counters.note(msg):
                 try:
                     self.handle(msg, arrival_ns)
                 except (ValueError, TypeError, ArithmeticError):  # NaN fields and the like
                     self.counters.malformed += 1
+        return True
 
     def handle(self, msg: Any, arrival_ns: int) -> None:
         if (msg.get_type() == "HEARTBEAT" and self.target is None
@@ -588,7 +758,9 @@ class LinkSet:
 
 
 def _late(links: Sequence[SitlLink], up: Any) -> str:
-    return ", ".join(f"{lk.agent} (tcp:{lk.host}:{lk.port})" for lk in links if not up(lk))
+    return ", ".join(f"{lk.agent} ({lk.transport}:{lk.host}:{lk.port}"
+                     f"{'; ' + lk.errors[-1] if lk.errors else ''})"
+                     for lk in links if not up(lk))
 
 
 @dataclass
@@ -602,10 +774,11 @@ class Truth:
 
 
 class TruthLink(SitlLink):
-    """SERIAL1 of one SITL instance: its true position as SIM_STATE, and the link latency.
+    """The ground-truth link of one SITL instance: its true position, and the latency.
 
-    SIM_STATE is asked for with MAV_CMD_SET_MESSAGE_INTERVAL at ``rate_hz`` (again each
-    second until it streams) and TIMESYNC is sent every second.
+    ArduCopter (TCP, SERIAL1): SIM_STATE. PX4 SIH (UDP, its display link):
+    HIL_STATE_QUATERNION. Either is asked for with MAV_CMD_SET_MESSAGE_INTERVAL at
+    ``rate_hz`` (again each second until it streams) and TIMESYNC is sent every second.
 
     Time stamp of a sample: SIM_STATE carries no time, so a sample is taken to be
     ``latency`` older than its arrival (CLOCK_MONOTONIC when this process read it), with
@@ -618,9 +791,12 @@ class TruthLink(SitlLink):
 
     def __init__(self, *, index: int, agent: str, host: str, port: int,
                  origin: tuple[float, float, float], rate_hz: float,
-                 source_system: int = 254) -> None:
+                 source_system: int = 254, transport: str = "tcp",
+                 peer_port: int | None = None) -> None:
         super().__init__(index=index, agent=agent, host=host, port=port,
-                         source_system=source_system)
+                         source_system=source_system, transport=transport,
+                         peer_port=peer_port)
+        self.truth_msg_id = SIM_STATE_ID if transport == "tcp" else HIL_STATE_QUATERNION_ID
         self.origin = origin
         self.rate_hz = float(rate_hz)
         self.truth: Truth | None = None
@@ -637,7 +813,7 @@ class TruthLink(SitlLink):
         return ordered[len(ordered) // 2] // 2
 
     def maintain(self, now_mono: float) -> None:
-        """Ask for SIM_STATE until it streams; TIMESYNC every second."""
+        """Ask for the truth until it streams; TIMESYNC every second."""
         R = self._mavlink2
         target = self.target
         if target is None:
@@ -647,7 +823,7 @@ class TruthLink(SitlLink):
         if not streaming and now_mono - self._last_request_mono >= 1.0:
             self._last_request_mono = now_mono
             self._send(lambda mav: mav.command_long_send(
-                target[0], target[1], R.MAV_CMD_SET_MESSAGE_INTERVAL, 0, SIM_STATE_ID,
+                target[0], target[1], R.MAV_CMD_SET_MESSAGE_INTERVAL, 0, self.truth_msg_id,
                 1e6 / self.rate_hz, 0, 0, 0, 0, 0))
         if now_mono >= self._next_sync_mono:
             self._next_sync_mono = now_mono + _TIMESYNC_PERIOD_S
@@ -670,6 +846,13 @@ class TruthLink(SitlLink):
             vel = (float(msg.ve), float(msg.vn), -float(msg.vd))
             if not all(math.isfinite(c) for c in (*pos, *vel)):
                 raise ValueError("non-finite SIM_STATE")
+            self.truth = Truth(arrival_ns - self.latency_ns, np.array(pos), np.array(vel))
+            self.samples += 1
+        elif kind == "HIL_STATE_QUATERNION":
+            lat, lon, alt, vel = hil_state_truth(msg)
+            pos = geodetic_to_enu(lat, lon, alt, self.origin)
+            if not all(math.isfinite(c) for c in (*pos, *vel)):
+                raise ValueError("non-finite HIL_STATE_QUATERNION")
             self.truth = Truth(arrival_ns - self.latency_ns, np.array(pos), np.array(vel))
             self.samples += 1
 
@@ -749,8 +932,8 @@ class SitlTags:
                             ready()
                     elif time.monotonic() > deadline:
                         late = _late(self.links, lambda lk: lk.truth is not None)
-                        raise SitlError(f"no SIM_STATE within {connect_timeout_s:g} s from "
-                                        f"{late}")
+                        raise SitlError(f"no ground truth within {connect_timeout_s:g} s "
+                                        f"from {late}")
                 self.publish_due()
                 next_slot_mono_s = self._t0_mono_ns / 1e9 + self.tags.next_slot_s()
                 links.service(min(0.05, next_slot_mono_s - time.monotonic_ns() / 1e9))
@@ -885,7 +1068,7 @@ class SitlWind:
 
 # ---------------------------------------------------------------- the two commands
 def _links_cli(prog: str, description: str, argv: Sequence[str] | None, *,
-               bus: bool) -> Any:
+               bus: bool, autopilot: bool = False) -> Any:
     """Parse the arguments ``swarm sitl-tags`` and ``swarm sitl-wind`` share (the zenoh
     options only with ``bus``).
 
@@ -895,6 +1078,9 @@ def _links_cli(prog: str, description: str, argv: Sequence[str] | None, *,
 
     p = argparse.ArgumentParser(prog=prog, description=description)
     p.add_argument("--scenario", default="paper", help="scenario name or TOML path")
+    if autopilot:
+        p.add_argument("--autopilot", choices=("arducopter-sitl", "px4-sih"),
+                       default="arducopter-sitl", help="the SITL flavour (default %(default)s)")
     p.add_argument("--instances", required=True, metavar="N,N,...",
                    help="SITL instance number of each UAV, in scenario order")
     p.add_argument("--host", default="127.0.0.1", help="the SITLs' host (default %(default)s)")
@@ -970,15 +1156,16 @@ def tags_main(argv: Sequence[str] | None = None) -> int:
     link does not come up, 2 on bad arguments)."""
     prog = "swarm sitl-tags"
     parsed = _links_cli(
-        prog, "Simulated UWB tags (the scenario's [noise] and TDMA slots) of ArduCopter "
-        "SITL copters, from each SITL's ground truth (SIM_STATE on its SERIAL1 port).",
-        argv, bus=True)
+        prog, "Simulated UWB tags (the scenario's [noise] and TDMA slots) of SITL copters, "
+        "from each simulator's ground truth (ArduCopter: SIM_STATE on its SERIAL1 port; "
+        "PX4 SIH: HIL_STATE_QUATERNION on its display link).", argv, bus=True, autopilot=True)
     if parsed is None:
         return 2
     args, scenario, instances, opts = parsed
     origin = (scenario.origin.lat_deg, scenario.origin.lon_deg, scenario.origin.alt_m)
-    links = [TruthLink(index=k, agent=a.id, host=args.host, port=serial_port(n, 1),
-                       origin=origin, rate_hz=scenario.noise.rate_hz)
+    backend = backend_named(args.autopilot)
+    links = [backend.truth_link(index=k, agent=a.id, instance=n, host=args.host,
+                                origin=origin, rate_hz=scenario.noise.rate_hz)
              for k, (a, n) in enumerate(zip(scenario.agents, instances, strict=True))]
 
     def make(bus: Any) -> SitlTags:

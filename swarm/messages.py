@@ -186,6 +186,9 @@ class VehicleState(_Base, frozen=True, forbid_unknown_fields=True, kw_only=True)
     pos_t_ns: when the autopilot measured the global position (its own clock mapped to
     the bridge's wall clock, ns since the epoch; None with no position): an agent flying
     on ``scenario_pos_m`` steps once per new ``pos_t_ns`` and stamps its step with it.
+    ekf_ok: the autopilot's estimator health (ArduPilot EKF_STATUS_REPORT / PX4
+    ESTIMATOR_STATUS flags: attitude, horizontal velocity and absolute horizontal position,
+    no constant-position mode; None: not reported).
     """
 
     agent: Id
@@ -210,6 +213,7 @@ class VehicleState(_Base, frozen=True, forbid_unknown_fields=True, kw_only=True)
     malformed: Count
     watchdog: Text
     pos_t_ns: TimeNs | None = None
+    ekf_ok: bool | None = None
 
 
 class LinkStatus(_Base, frozen=True, forbid_unknown_fields=True, kw_only=True):

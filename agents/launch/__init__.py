@@ -7,8 +7,10 @@ Processes (each in its own process group, its log in ``<out>/logs/<name>.log``):
   ``bridges/sitl.py``: its own instance number, home at the UAV's start, directory
   ``<out>/sitl/<agent>/`` for its eeprom.bin and dataflash logs (its console in
   ``<out>/logs/sitl-<agent>.log``), the scenario's mean wind as SIM_WIND_* parameters), its gusts
-  (``swarm sitl-wind``, one process, when the scenario has any) and, with
-  ``--position-source uwb``, their simulated UWB tags (``swarm sitl-tags``, one process),
+  (``swarm sitl-wind``, one process, when the scenario has any), or with ``--autopilot
+  px4-sih`` one PX4 SITL with its SIH physics per UAV (``bridges/px4_sih.py``, no wind),
+  and, with ``--position-source uwb``, their simulated UWB tags (``swarm sitl-tags``, one
+  process),
 - one MAVLink bridge per UAV (``swarm bridge mavlink --arm --takeoff ALT``),
 - one agent per UAV (``swarm agent``),
 - the recorder (``swarm record``; skipped with ``--no-record``),

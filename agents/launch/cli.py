@@ -10,7 +10,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from agents.launch.plan import AUTOPILOTS, ROUTER_MIN_UAVS, UpConfig
+from agents.launch.plan import AUTOPILOTS, ROUTER_MIN_UAVS, SITL_AUTOPILOTS, UpConfig
 from agents.launch.run import Launch
 
 if TYPE_CHECKING:
@@ -62,8 +62,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="agents' position source (default: uwb simulated, mavlink external "
                    "and SITL)")
     p.add_argument("--autopilot", choices=AUTOPILOTS, default="sim",
-                   help="vehicle back-end: sim (swarm vehicles, the default) or "
-                   "arducopter-sitl (one ArduCopter SITL per UAV)")
+                   help="vehicle back-end: sim (swarm vehicles, the default), "
+                   "arducopter-sitl (one ArduCopter SITL per UAV) or px4-sih (one PX4 SITL "
+                   "with its SIH physics per UAV)")
+    p.add_argument("--px4-dir", metavar="DIR", default=None,
+                   help="the unpacked PX4 SITL (bin/px4 and etc/; default: $SWARM_SITL_PX4)")
     p.add_argument("--sitl-binary", metavar="PATH", default=None,
                    help="the ArduCopter SITL binary (default: $SWARM_SITL_ARDUCOPTER)")
     p.add_argument("--sitl-defaults", metavar="FILE", default=None,
@@ -100,7 +103,7 @@ def config_from_args(ns: argparse.Namespace) -> UpConfig:
     scenario = load_scenario(ns.scenario)
     mavlink = _parse_mavlink(ns.mavlink, scenario.ids)
     router = ns.router or (not ns.mesh and len(scenario.ids) >= ROUTER_MIN_UAVS)
-    sitl_binary, sitl_defaults = _sitl_args(ns, scenario, mavlink)
+    sitl_binary, sitl_defaults, px4_dir = _sitl_args(ns, scenario, mavlink)
     from logs.foxglove_live import check_foxglove_arguments
 
     check_foxglove_arguments(ns)
@@ -109,48 +112,69 @@ def config_from_args(ns: argparse.Namespace) -> UpConfig:
                     router=router, mesh=ns.mesh, mavlink=mavlink,
                     position_source=ns.position_source, autopilot=ns.autopilot,
                     sitl_binary=sitl_binary, sitl_defaults=sitl_defaults,
-                    sitl_heading_deg=ns.sitl_heading,
+                    sitl_heading_deg=ns.sitl_heading, px4_dir=px4_dir,
                     secure=ns.secure, json=ns.json, start_timeout_s=ns.start_timeout,
                     start_gate_timeout_s=ns.start_gate_timeout,
                     foxglove=ns.foxglove, allow_control=ns.allow_control,
                     foxglove_backlog=ns.foxglove_backlog)
 
 
-def _sitl_args(ns: argparse.Namespace, scenario: Scenario,
-               mavlink: dict[str, str]) -> tuple[Path | None, Path | None]:
-    """Check the ``--autopilot``/``--sitl-*`` options; (binary, defaults) for SITL.
+def _sitl_args(ns: argparse.Namespace, scenario: Scenario, mavlink: dict[str, str],
+               ) -> tuple[Path | None, Path | None, Path | None]:
+    """Check the ``--autopilot``/``--sitl-*``/``--px4-dir`` options; (ArduCopter binary,
+    defaults, PX4 directory) for SITL.
 
     ValueError (bridges.sitl.SitlError) naming the option and what is wrong."""
     from bridges import sitl
 
-    sitl_opts = [flag for flag, value in (("--sitl-binary", ns.sitl_binary),
+    ardu_opts = [flag for flag, value in (("--sitl-binary", ns.sitl_binary),
                                           ("--sitl-defaults", ns.sitl_defaults),
                                           ("--sitl-heading", ns.sitl_heading))
                  if value is not None]
-    if ns.autopilot != "arducopter-sitl":
-        if sitl_opts:
-            raise sitl.SitlError(f"{', '.join(sitl_opts)} need(s) --autopilot arducopter-sitl")
-        return None, None
+    if ns.autopilot != "arducopter-sitl" and ardu_opts:
+        raise sitl.SitlError(f"{', '.join(ardu_opts)} need(s) --autopilot arducopter-sitl"
+                             + (" (SIH boots every copter facing north; the bridge turns it "
+                                "to the scenario's yaw)" if ns.autopilot == "px4-sih" else ""))
+    if ns.autopilot != "px4-sih" and ns.px4_dir is not None:
+        raise sitl.SitlError("--px4-dir needs --autopilot px4-sih")
+    if ns.autopilot not in SITL_AUTOPILOTS:
+        return None, None, None
     if mavlink:
-        raise sitl.SitlError("--mavlink flies external vehicles; it excludes --autopilot "
-                             "arducopter-sitl (which starts its own)")
+        raise sitl.SitlError(f"--mavlink flies external vehicles; it excludes --autopilot "
+                             f"{ns.autopilot} (which starts its own)")
     if ns.speed != 1.0:
         # The bridges stamp every state with the wall clock, and the agents take their
         # filter's, acceleration limit's and leader reference's durations from the stamps
         # of their samples: at --speedup N the firmware would fly N times faster than the
         # law thinks (the tags' TDMA slots and the bridges' timeouts too).
         raise sitl.SitlError(
-            f"--speed {ns.speed:g}: --autopilot arducopter-sitl runs at --speed 1 only "
-            "(SITL's --speedup would scale the firmware's clock, but the bridges stamp "
+            f"--speed {ns.speed:g}: --autopilot {ns.autopilot} runs at --speed 1 only "
+            "(SITL's speed-up would scale the firmware's clock, but the bridges stamp "
             "positions with the wall clock and the agents' filter, limits and leader "
             "reference run on those stamps)")
+    if ns.autopilot == "px4-sih":
+        return None, None, _px4_dir(ns, scenario)
     if ns.sitl_heading is not None:
         sitl.home_of((0.0, 0.0), 0.0, (0.0, 0.0, 0.0), ns.sitl_heading)  # range check
     binary = sitl.resolve_binary(ns.sitl_binary)
     if len(scenario.ids) > sitl.MAX_INSTANCES:
         raise sitl.SitlError(f"scenario {ns.scenario!r} has {len(scenario.ids)} UAVs; "
                              f"--autopilot arducopter-sitl runs at most {sitl.MAX_INSTANCES}")
-    return binary, sitl.resolve_defaults(binary, ns.sitl_defaults)
+    return binary, sitl.resolve_defaults(binary, ns.sitl_defaults), None
+
+
+def _px4_dir(ns: argparse.Namespace, scenario: Scenario) -> Path:
+    """``--autopilot px4-sih``: the scenario flyable on SIH (no wind, at most as many UAVs
+    as PX4 instances) and the PX4 directory resolved; SitlError naming what is wrong."""
+    from bridges import px4_sih, sitl
+
+    px4_sih.Px4Sih.check_scenario(scenario)
+    most = px4_sih.LIMIT - px4_sih.FIRST_INSTANCE
+    if len(scenario.ids) > most:
+        raise sitl.SitlError(
+            f"scenario {ns.scenario!r} has {len(scenario.ids)} UAVs; --autopilot px4-sih "
+            f"runs at most {most} (PX4 instances {px4_sih.FIRST_INSTANCE}-{px4_sih.LIMIT - 1})")
+    return px4_sih.resolve_px4_dir(ns.px4_dir)
 
 
 def run_up(cfg: UpConfig) -> int:

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Final
 
 from agents.launch.console import LaunchConsole, airborne_text
-from agents.launch.plan import LaunchError, UpConfig
+from agents.launch.plan import SITL_AUTOPILOTS, LaunchError, UpConfig
 from agents.launch.supervisor import StopSignals, Supervisor
 from agents.launch.watch import SwarmWatch
 
@@ -50,7 +50,7 @@ class FlightTimeouts:
     def of(cls, cfg: UpConfig, scenario: Scenario) -> FlightTimeouts:
         """``cfg``'s, or defaults for the swarm's size, altitude, speed and back-end."""
         n = len(scenario.ids)
-        sitl, external = cfg.autopilot == "arducopter-sitl", bool(cfg.mavlink)
+        sitl, external = cfg.autopilot in SITL_AUTOPILOTS, bool(cfg.mavlink)
         alt = scenario.altitude_m
         return cls(
             start_s=cfg.start_timeout_s or (30.0 + 1.5 * (2 * n + 2)),

@@ -3,7 +3,8 @@
 Nothing here starts a process: :class:`Planner` turns an :class:`UpConfig` and its
 scenario into :class:`~agents.launch.supervisor.Proc` entries (name, group, argv, how to
 tell it is up), in start order. The SITL back-end's instance numbers are leased here
-(``bridges.sitl.lease_instances``) and given back by :meth:`Planner.release`.
+(``bridges.sitl.Backend.lease``: ArduCopter's SITL or PX4's SIH) and given back by
+:meth:`Planner.release`.
 
 Rates and timeouts the children measure on the wall clock are scaled by ``--speed`` so
 that they keep their meaning in simulated time.
@@ -23,7 +24,7 @@ from agents.launch.supervisor import Child, Proc, ready_word, swarm_argv
 from swarm.errors import SwarmError
 
 if TYPE_CHECKING:
-    from bridges.sitl import InstanceLease, SitlSpec
+    from bridges.sitl import Backend, InstanceLease, SitlSpec
     from swarm.config import Scenario
 
 __all__ = ["LaunchError", "Planner", "RunPaths", "UpConfig", "free_tcp_port", "free_udp_base",
@@ -59,9 +60,10 @@ VEHICLE_TICK_MAX_HZ: Final[float] = 500.0
 #: From this many UAVs on, ``swarm up`` puts a router in the middle by default (a star of
 #: zenoh clients instead of a mesh of peers; see :meth:`Planner.bus_args`).
 ROUTER_MIN_UAVS: Final[int] = 8
-#: Vehicle back-ends of ``--autopilot``: ``sim`` (``swarm vehicles``) and the real
-#: ArduCopter firmware in SITL (room is left for PX4's SIH).
-AUTOPILOTS: Final[tuple[str, ...]] = ("sim", "arducopter-sitl")
+#: Vehicle back-ends of ``--autopilot``: ``sim`` (``swarm vehicles``) and real firmware
+#: in SITL: ArduCopter's SITL and PX4 with its SIH physics (bridges.sitl.Backend).
+SITL_AUTOPILOTS: Final[tuple[str, ...]] = ("arducopter-sitl", "px4-sih")
+AUTOPILOTS: Final[tuple[str, ...]] = ("sim", *SITL_AUTOPILOTS)
 
 
 def vehicle_tick_hz(speed: float) -> float:
@@ -83,7 +85,7 @@ class UpConfig:
     simulation, ``mavlink`` for external vehicles and SITL). autopilot: one of
     :data:`AUTOPILOTS`; for ``arducopter-sitl`` the resolved binary, the defaults file
     (None: SITL's own) and the home heading of every UAV (compass deg; None: each UAV's
-    scenario yaw).
+    scenario yaw); for ``px4-sih`` the resolved PX4 directory (``bin/px4``, ``etc/``).
     """
 
     scenario: str = "paper"
@@ -99,6 +101,7 @@ class UpConfig:
     sitl_binary: Path | None = None
     sitl_defaults: Path | None = None
     sitl_heading_deg: float | None = None
+    px4_dir: Path | None = None
     secure: bool = False
     json: bool = False
     start_timeout_s: float | None = None
@@ -169,8 +172,9 @@ class Planner:
     """The process list of one run, built without starting anything.
 
     ``position_source`` is the agents' (resolved: ``uwb`` in simulation, ``mavlink`` for
-    external vehicles and SITL); ``sitl_lease``/``sitl_specs`` are set by :meth:`plan`
-    with ``--autopilot arducopter-sitl``.
+    external vehicles and SITL); ``sitl_backend`` is the SITL flavour
+    (:class:`bridges.sitl.Backend`, None without SITL), ``sitl_lease``/``sitl_specs`` are
+    set by :meth:`plan` with SITL.
     """
 
     def __init__(self, cfg: UpConfig, scenario: Scenario, paths: RunPaths) -> None:
@@ -179,7 +183,15 @@ class Planner:
         self.paths = paths
         self.ids = scenario.ids
         self.external = bool(cfg.mavlink)
-        self.sitl = cfg.autopilot == "arducopter-sitl"
+        self.sitl = cfg.autopilot in SITL_AUTOPILOTS
+        self.sitl_backend: Backend | None = None
+        if self.sitl:
+            from bridges import sitl
+
+            self.sitl_backend = sitl.backend_named(cfg.autopilot, **(
+                {"px4_dir": cfg.px4_dir} if cfg.autopilot == "px4-sih" else
+                {"binary": cfg.sitl_binary, "defaults": cfg.sitl_defaults,
+                 "heading_deg": cfg.sitl_heading_deg}))
         self.position_source = cfg.position_source or (
             "mavlink" if self.external or self.sitl else "uwb")
         self.sitl_lease: InstanceLease | None = None  # while SITL runs
@@ -203,9 +215,10 @@ class Planner:
         return args
 
     def _proc(self, name: str, group: str, argv: list[str], *, token: str | None = None,
-              ready: Callable[[str], bool] | None = None, cwd: Path | None = None) -> Proc:
-        return Proc(Child(name, argv, self.paths.logs_dir / f"{name}.log", cwd=cwd), group,
-                    token, ready)
+              ready: Callable[[str], bool] | None = None, cwd: Path | None = None,
+              env: dict[str, str] | None = None) -> Proc:
+        return Proc(Child(name, argv, self.paths.logs_dir / f"{name}.log", cwd=cwd, env=env),
+                    group, token, ready)
 
     def router(self, endpoint: str) -> Proc:
         """The zenoh router listening on ``endpoint`` (with --router)."""
@@ -269,33 +282,35 @@ class Planner:
         return proc, {a: f"udpout:127.0.0.1:{base + 10 * k}" for k, a in enumerate(self.ids)}
 
     def _sitl(self, endpoint: str) -> tuple[list[Proc], dict[str, str]]:
-        """One ArduCopter SITL per UAV, the gusts' driver if the scenario has gusts, the
-        tags with UWB positions; and the bridges' URLs.
+        """One SITL instance per UAV, the gusts' driver if the scenario has gusts
+        (ArduCopter; PX4 SIH refuses wind), the tags with UWB positions; and the bridges'
+        URLs.
 
-        The instance numbers are leased (``bridges.sitl.lease_instances``) until
+        The instance numbers are leased (``bridges.sitl.Backend.lease``) until
         :meth:`release` gives them back."""
         from bridges import sitl
 
-        assert self.cfg.sitl_binary is not None  # config_from_args resolved it
-        self.sitl_lease = sitl.lease_instances(len(self.ids))
-        self.sitl_specs = sitl.plan_instances(
-            self.scenario, binary=Path(self.cfg.sitl_binary), defaults=self.cfg.sitl_defaults,
-            instances=self.sitl_lease.instances, run_dir=self.paths.out_dir,
-            heading_deg=self.cfg.sitl_heading_deg)
+        backend = self.sitl_backend
+        assert backend is not None  # self.sitl
+        self.sitl_lease = backend.lease(len(self.ids))
+        self.sitl_specs = backend.plan(self.scenario, instances=self.sitl_lease.instances,
+                                       run_dir=self.paths.out_dir)
         procs: list[Proc] = []
         for spec in self.sitl_specs:
-            spec.write_parm()
+            spec.prepare()
             procs.append(self._proc(f"sitl-{spec.agent}", "sitl", spec.argv(),
-                                    ready=sitl.ready_line, cwd=spec.workdir))
+                                    ready=backend.ready_line, cwd=spec.workdir,
+                                    env=spec.env()))
         instances = ["--scenario", self.cfg.scenario, "--instances",
                      ",".join(str(s.instance) for s in self.sitl_specs)]
-        if sitl.has_gusts(self.scenario.wind):
+        if backend.name == sitl.ArduCopterSitl.name and sitl.has_gusts(self.scenario.wind):
             procs.append(self._proc("sitl-wind", "vehicles", swarm_argv("sitl-wind", *instances),
                                     token=None, ready=ready_word))
         if self.position_source == "uwb":
             procs.append(self._proc(
                 "sitl-tags", "vehicles",
-                swarm_argv("sitl-tags", *instances, *self.bus_args(endpoint, "sim")),
+                swarm_argv("sitl-tags", *instances, "--autopilot", backend.name,
+                           *self.bus_args(endpoint, "sim")),
                 token=None, ready=ready_word))
         return procs, {spec.agent: spec.bridge_url for spec in self.sitl_specs}
 
@@ -354,8 +369,8 @@ class Planner:
 
     def backend_text(self) -> str:
         """The vehicles' back-end, for the start-up line."""
-        if self.sitl:
-            return (f"ArduCopter SITL instances "
+        if self.sitl_backend is not None:
+            return (f"{self.sitl_backend.label} instances "
                     f"{', '.join(str(s.instance) for s in self.sitl_specs)}")
         return "external vehicles" if self.external else "simulated vehicles"
 

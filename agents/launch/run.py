@@ -126,7 +126,8 @@ class Launch:
                          f"speed {self.cfg.speed:g}x, bus {endpoint}); logs in "
                          f"{self.paths.logs_dir}")
         t0 = time.monotonic()
-        self.supervisor.start_all(self.signals)
+        backend = self.planner.sitl_backend  # None: no SITL instance to wait for
+        self.supervisor.start_all(self.signals, sitl_what=backend.ready_what if backend else "")
         self.supervisor.wait_up(timeouts.start_s, pump=self.watch.pump, alive=self.watch.alive,
                                 signals=self.signals)
         self.console.say(f"all {len(self.procs)} processes up in {time.monotonic() - t0:.1f} s; "

@@ -36,8 +36,8 @@ _POLL_S = 0.05
 #: How long children get to exit after SIGINT before SIGKILL, s.
 STOP_TIMEOUT_S: Final[float] = 8.0
 RECORDER_STOP_TIMEOUT_S: Final[float] = 30.0
-#: Bound for SITL until an instance listens on SERIAL0 (it starts in well under a
-#: second; allow for a loaded machine), s.
+#: Bound for SITL until an instance is up (ArduCopter listens on SERIAL0, PX4 starts its
+#: MAVLink links: well under a second; allow for a loaded machine), s.
 SITL_LISTEN_TIMEOUT_S: Final[float] = 30.0
 #: Bound for the router's 'ready' line, s.
 ROUTER_READY_TIMEOUT_S: Final[float] = 20.0
@@ -247,8 +247,9 @@ class Supervisor:
         router.child.start()
         router.child.wait_line(ready_word, ROUTER_READY_TIMEOUT_S)
 
-    def start_all(self, signals: StopSignals) -> None:
-        """Start every process but the router (already up)."""
+    def start_all(self, signals: StopSignals, *, sitl_what: str) -> None:
+        """Start every process but the router (already up); ``sitl_what`` says what a SITL
+        instance that never came up failed to do (its back-end's words)."""
         # SITL first: each blocks on SERIAL0 until its bridge connects, so it must
         # listen before the bridges start (bounded; Ctrl-C breaks the wait)
         sitls = [p for p in self.procs if p.group == "sitl"]
@@ -258,7 +259,7 @@ class Supervisor:
         for proc in sitls:
             assert proc.ready is not None
             proc.child.wait_line(proc.ready, max(0.1, deadline - time.monotonic()),
-                                 what="did not listen on its SERIAL0 port")
+                                 what=sitl_what)
             signals.check()
         for proc in self.procs:
             if proc.group in ("router", "sitl"):

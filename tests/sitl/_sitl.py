@@ -1,7 +1,8 @@
 """Shared pieces of the SITL tests: the binary, ``swarm up`` runs and their checks.
 
 The SITL tests fly the real ArduCopter firmware (``SWARM_SITL_ARDUCOPTER`` names the
-binary; ``.ci/run`` points it at ``../shared/sitl/arducopter/arducopter``). Every process
+binary; ``.ci/run`` points it at ``../shared/sitl/arducopter/arducopter``) and PX4 with
+SIH (``SWARM_SITL_PX4``: the unpacked archive of ``../shared/sitl/px4/``). Every process
 a test starts is stopped by it; :func:`no_process_left` checks, through /proc, that no
 ``arducopter`` or ``swarm`` process of the run is left (their cwd or argv name the run
 directory).
@@ -28,6 +29,15 @@ needs_sitl = pytest.mark.skipif(
            "./waf configure --board sitl && ./waf copter)")
 SITL_MARKS = [pytest.mark.sitl, pytest.mark.integration, pytest.mark.slow, needs_sitl,
               pytest.mark.timeout(900)]  # boot, EKF, take-off, 90 s, landing, report
+#: PX4 v1.15.2 SITL with SIH, unpacked (bin/px4 and etc/): .ci/run unpacks the archive of
+#: ../shared/sitl/px4/ into a temporary directory and sets the variable
+PX4_DIR = os.environ.get("SWARM_SITL_PX4", "")
+needs_px4 = pytest.mark.skipif(
+    not (PX4_DIR and os.access(os.path.join(PX4_DIR, "bin", "px4"), os.X_OK)),
+    reason="set SWARM_SITL_PX4 to an unpacked PX4 SITL SIH build (bin/px4 and etc/: "
+           "tar xzf ../shared/sitl/px4/px4_sitl_sih-v1.15.2-linux-x86_64.tar.gz -C DIR)")
+PX4_MARKS = [pytest.mark.sitl, pytest.mark.integration, pytest.mark.slow, needs_px4,
+             pytest.mark.timeout(900)]
 #: keys whose messages may not be lost (reliable, blocking congestion control)
 MUST_NOT_LOSE = ("cmd", "pose", "uwb", "ctl")
 
@@ -92,14 +102,14 @@ def _run_endpoints(run_dir: Path) -> set[str]:
 
 
 def no_process_left(run_dir: Path, timeout_s: float = 10.0) -> None:
-    """No arducopter or swarm process of the run (``run_dir`` in its cwd or argv, or the
-    run's bus endpoint in its argv) is left (bounded wait)."""
+    """No arducopter, px4 or swarm process of the run (``run_dir`` in its cwd or argv, or
+    the run's bus endpoint in its argv) is left (bounded wait)."""
     run = str(run_dir)
     marks = [*_run_endpoints(run_dir)]
     deadline = time.monotonic() + timeout_s
     while True:
         left = [(pid, cmd) for pid, cmd, cwd in _proc_entries()
-                if ("arducopter" in cmd or "swarm.cli" in cmd)
+                if any(word in cmd for word in ("arducopter", "bin/px4", "swarm.cli"))
                 and (run in cwd or run in cmd or any(f"{m} " in f"{cmd} " for m in marks))]
         if not left:
             return
@@ -171,3 +181,56 @@ def stop_group(proc: subprocess.Popen[bytes], *, sig: int = signal.SIGINT,
     except subprocess.TimeoutExpired:
         os.killpg(proc.pid, signal.SIGKILL)
         proc.communicate()
+
+
+def wait_for(what: str, cond: Any, timeout_s: float, step_s: float = 0.2) -> Any:
+    """Poll ``cond()`` every ``step_s`` until it is truthy (returned), failing the test
+    after ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        got = cond()
+        if got:
+            return got
+        if time.monotonic() > deadline:
+            pytest.fail(f"timed out after {timeout_s:.0f} s waiting for {what}")
+        time.sleep(step_s)
+
+
+def child_argv(run: Path, name: str) -> list[str] | None:
+    """The argv ``swarm up`` started child ``name`` with (its log's first line)."""
+    log = run / "logs" / f"{name}.log"
+    if not log.is_file():
+        return None
+    first = log.read_text(errors="replace").split("\n", 1)[0]
+    return first[2:].split() if first.startswith("$ ") else None
+
+
+def pid_of(argv: list[str]) -> int | None:
+    """The pid of the process running exactly ``argv``."""
+    want = " ".join(argv)
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                cmd = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode().strip()
+            except OSError:
+                continue
+            if cmd == want:
+                return int(entry.name)
+    return None
+
+
+class Observer:
+    """A zenoh session of the test's own on the run's bus: the agents' statuses."""
+
+    def __init__(self, endpoint: str, swarm: str) -> None:
+        from swarm import keys
+        from swarm.bus import Bus, BusOptions
+        from swarm.messages import AgentStatus
+
+        self.bus = Bus.open(BusOptions(mode="peer", connect=(endpoint,), multicast=False))
+        self.status: dict[str, AgentStatus] = {}
+        self.bus.subscribe(keys.kind_glob(swarm, "status"), AgentStatus,
+                           lambda _k, m: self.status.__setitem__(m.agent, m))
+
+    def close(self) -> None:
+        self.bus.close()

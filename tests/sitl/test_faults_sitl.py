@@ -19,59 +19,20 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pytest
-from _sitl import BIN, SITL_MARKS, free_instances, no_process_left, stop_group, swarm_argv
+from _sitl import (
+    BIN,
+    SITL_MARKS,
+    Observer,
+    child_argv,
+    free_instances,
+    no_process_left,
+    pid_of,
+    stop_group,
+    swarm_argv,
+    wait_for,
+)
 
 pytestmark = SITL_MARKS
-
-
-def _wait(what: str, cond, timeout_s: float, step_s: float = 0.2):
-    deadline = time.monotonic() + timeout_s
-    while True:
-        got = cond()
-        if got:
-            return got
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out after {timeout_s:.0f} s waiting for {what}")
-        time.sleep(step_s)
-
-
-def _child_argv(run: Path, name: str) -> list[str] | None:
-    log = run / "logs" / f"{name}.log"
-    if not log.is_file():
-        return None
-    first = log.read_text(errors="replace").split("\n", 1)[0]
-    return first[2:].split() if first.startswith("$ ") else None
-
-
-def _pid_of(argv: list[str]) -> int | None:
-    want = " ".join(argv)
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                cmd = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode().strip()
-            except OSError:
-                continue
-            if cmd == want:
-                return int(entry.name)
-    return None
-
-
-class _Observer:
-    """A zenoh session of the test's own on the run's bus: the agents' statuses."""
-
-    def __init__(self, endpoint: str, swarm: str) -> None:
-        from swarm import keys
-        from swarm.bus import Bus, BusOptions
-        from swarm.messages import AgentStatus
-
-        self.bus = Bus.open(BusOptions(mode="peer", connect=(endpoint,), multicast=False))
-        self.status: dict[str, AgentStatus] = {}
-        self.bus.subscribe(keys.kind_glob(swarm, "status"), AgentStatus,
-                           lambda _k, m: self.status.__setitem__(m.agent, m))
-
-    def close(self) -> None:
-        self.bus.close()
 
 
 def test_bridge_killed_mid_flight_the_copter_stops_and_the_swarm_holds(tmp_path: Path) -> None:
@@ -83,25 +44,25 @@ def test_bridge_killed_mid_flight_the_copter_stops_and_the_swarm_holds(tmp_path:
         up = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=err, start_new_session=True)
     obs = None
     try:
-        _wait("the start", lambda: "sent start" in console.read_text(errors="replace"), 400, 1.0)
-        bridge = _child_argv(run, "bridge-uav2")
+        wait_for("the start", lambda: "sent start" in console.read_text(errors="replace"), 400, 1.0)
+        bridge = child_argv(run, "bridge-uav2")
         assert bridge is not None
         endpoint = bridge[bridge.index("--connect") + 1]
-        obs = _Observer(endpoint, "paper")
-        _wait("every agent tracking", lambda: len(obs.status) == 4 and all(
+        obs = Observer(endpoint, "paper")
+        wait_for("every agent tracking", lambda: len(obs.status) == 4 and all(
             s.mode == "track" for s in obs.status.values()), 30)
         time.sleep(8.0)  # the leader well under way
-        pid = _pid_of(bridge)
+        pid = pid_of(bridge)
         assert pid is not None
         t_kill_ns = time.time_ns()
         os.kill(pid, signal.SIGKILL)
-        st = _wait("uav2 holding for its bridge", lambda: (
+        st = wait_for("uav2 holding for its bridge", lambda: (
             obs.status.get("uav2") if obs.status.get("uav2") is not None
             and obs.status["uav2"].hold_reason == "own bridge gone" else None), 10)
         assert st.mode == "hold"
         # the agents that sense uav2 hold with it; the hold travels up to the leader
         for agent in ("uav3", "uav4"):
-            _wait(f"{agent} holding", lambda a=agent: obs.status[a].mode == "hold", 10)
+            wait_for(f"{agent} holding", lambda a=agent: obs.status[a].mode == "hold", 10)
         out, _ = up.communicate(timeout=300)
     finally:
         if obs is not None:
@@ -163,15 +124,16 @@ def test_signing_provisioned_sitl_flies_the_signed_bridge_and_refuses_unsigned(
         procs.append(bridge)
         # provision the key over SERIAL1 (as a GCS does once); from then on SITL signs what it
         # sends and refuses unsigned commands
-        gcs = _wait("SERIAL1", lambda: _try_connect(mavutil, f"tcp:127.0.0.1:{5762 + 10 * inst}"),
-                    60, 0.5)
+        gcs = wait_for("SERIAL1",
+                       lambda: _try_connect(mavutil, f"tcp:127.0.0.1:{5762 + 10 * inst}"),
+                       60, 0.5)
         gcs.wait_heartbeat(timeout=30)
         gcs.mav.setup_signing_send(gcs.target_system, gcs.target_component, key,
                                    int((time.time() - 1420070400) * 1e5))
         time.sleep(1.0)
         # a signed observer on SERIAL2 (a signed link's requests are obeyed)
         serial2 = f"tcp:127.0.0.1:{5763 + 10 * inst}"
-        watch = _wait("SERIAL2", lambda: _try_connect(mavutil, serial2),
+        watch = wait_for("SERIAL2", lambda: _try_connect(mavutil, serial2),
                       30, 0.5)
         watch.setup_signing(key, sign_outgoing=True)
         watch.wait_heartbeat(timeout=30)
@@ -188,7 +150,7 @@ def test_signing_provisioned_sitl_flies_the_signed_bridge_and_refuses_unsigned(
             alt = relative_alt_m()
             return alt is not None and alt > 2.5
 
-        _wait("the signed bridge's take-off", airborne, 180, 0.0)
+        wait_for("the signed bridge's take-off", airborne, 180, 0.0)
         # an unsigned LAND (mode 9) on SERIAL1: no COMMAND_ACK, the copter stays up
         for _ in range(3):
             gcs.mav.command_long_send(gcs.target_system, 1, mavutil.mavlink.MAV_CMD_DO_SET_MODE,
@@ -241,26 +203,26 @@ def test_agent_killed_and_restarted_mid_flight_the_swarm_holds(tmp_path: Path) -
     obs = None
     again: subprocess.Popen[bytes] | None = None
     try:
-        _wait("the start", lambda: "sent start" in console.read_text(errors="replace"), 400, 1.0)
-        agent = _child_argv(run, "agent-uav2")
+        wait_for("the start", lambda: "sent start" in console.read_text(errors="replace"), 400, 1.0)
+        agent = child_argv(run, "agent-uav2")
         assert agent is not None
-        obs = _Observer(agent[agent.index("--connect") + 1], "paper")
-        _wait("every agent tracking", lambda: len(obs.status) == 4 and all(
+        obs = Observer(agent[agent.index("--connect") + 1], "paper")
+        wait_for("every agent tracking", lambda: len(obs.status) == 4 and all(
             s.mode == "track" for s in obs.status.values()), 30)
         time.sleep(6.0)
-        pid = _pid_of(agent)
+        pid = pid_of(agent)
         assert pid is not None
         os.kill(pid, signal.SIGKILL)
         # uav3 is sensed by uav2: it holds while uav2 is silent, and uav4 holds with it
         for who in ("uav3", "uav4"):
-            _wait(f"{who} holding", lambda w=who: obs.status[w].mode == "hold", 10)
+            wait_for(f"{who} holding", lambda w=who: obs.status[w].mode == "hold", 10)
         assert "uav2" in obs.status["uav3"].hold_reason
         with open(tmp_path / "agent-uav2.again.log", "wb") as log:
             again = subprocess.Popen(agent, stdout=log, stderr=subprocess.STDOUT,
                                      start_new_session=True)
         t_again_ns = time.time_ns()
-        _wait("the restarted uav2 reporting", lambda: obs.status["uav2"].t_ns > t_again_ns, 30)
-        _wait("the restarted uav2 idle", lambda: obs.status["uav2"].mode == "idle", 10)
+        wait_for("the restarted uav2 reporting", lambda: obs.status["uav2"].t_ns > t_again_ns, 30)
+        wait_for("the restarted uav2 idle", lambda: obs.status["uav2"].mode == "idle", 10)
         time.sleep(2.0)
         assert obs.status["uav3"].mode == "hold" and "uav2" in obs.status["uav3"].hold_reason
         out, _ = up.communicate(timeout=300)

@@ -1,0 +1,165 @@
+"""PX4 in the loop (issue "PX4 SITL"): the paper's indoor flight on four PX4 v1.15.2 SITL
+copters with SIH physics in OFFBOARD, and PX4's own offboard-loss failsafe.
+
+Skipped unless SWARM_SITL_PX4 names the unpacked PX4 SITL directory (``.ci/run`` unpacks
+../shared/sitl/px4/'s archive into a temporary one). Each flight boots four PX4 (20-35 s
+to "Ready for takeoff"); run them one at a time (four PX4 and the swarm's 13-14
+processes fill two cores). About 8 minutes for the three.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from _sitl import (
+    PX4_DIR,
+    PX4_MARKS,
+    Observer,
+    assert_flight_ok,
+    child_argv,
+    no_process_left,
+    pid_of,
+    run_up,
+    stop_group,
+    swarm_argv,
+    wait_for,
+    yaw_errors_in_flight_deg,
+)
+
+from swarm.config import load_scenario
+
+pytestmark = [*PX4_MARKS, pytest.mark.timeout(480)]
+RUN_TIMEOUT_S = 420.0
+
+
+def _px4_up(tmp_path: Path, source: str) -> None:
+    run = tmp_path / "run"
+    sc = load_scenario("paper")
+    code, verdict = run_up(run, "paper", "--autopilot", "px4-sih", "--px4-dir", PX4_DIR,
+                           "--position-source", source, "--duration", "90",
+                           "--start-timeout", "120", timeout_s=RUN_TIMEOUT_S)
+    try:
+        assert_flight_ok(code, verdict, sc.collision.r_h_m)
+        errs = yaw_errors_in_flight_deg(Path(verdict["mcap"]))
+        assert errs and max(errs) <= math.degrees(sc.safety.yaw_tolerance_rad), max(errs)
+        for agent in sc.ids:  # each PX4 ran in its own directory, its flight log kept
+            assert list((run / "sitl" / agent / "log").glob("*/*.ulg")), agent
+    finally:
+        no_process_left(run)
+
+
+def test_paper_on_px4_with_uwb_positions_holds_every_link(tmp_path: Path) -> None:
+    _px4_up(tmp_path, "uwb")
+
+
+def test_paper_on_px4_with_autopilot_positions_holds_every_link(tmp_path: Path) -> None:
+    _px4_up(tmp_path, "mavlink")
+
+
+# ---------------------------------------------------------------- the bridge killed
+def _modes_heard(port: int, stop: threading.Event, out: list[tuple[float, str, bool]]) -> None:
+    """PX4's HEARTBEATs on the dead bridge's port (PX4 keeps sending there): what a
+    restarted bridge would hear. (monotonic s, mode name, armed) per heartbeat."""
+    from pymavlink import mavutil
+
+    from bridges._mav import px4_mode_name
+
+    conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=250)
+    try:
+        while not stop.is_set():
+            msg = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5)
+            if msg is not None and msg.get_srcComponent() == 1 and msg.autopilot == 12:
+                out.append((time.monotonic(), px4_mode_name(msg.custom_mode),
+                            bool(msg.base_mode & 128)))
+    finally:
+        conn.close()
+
+
+def test_bridge_killed_mid_flight_px4_leaves_offboard_and_the_swarm_holds(
+        tmp_path: Path) -> None:
+    """SIGKILL uav2's bridge while tracking (UWB positions): PX4 loses its setpoint
+    stream and leaves OFFBOARD for Hold by itself (COM_OF_LOSS_T, COM_OBL_RC_ACT), still
+    armed, its true position at rest; uav2's agent holds with the reason, the agents
+    sensing it hold too, no link breaks; swarm up lands the others, reports the dead
+    bridge and leaves nothing running."""
+    from bridges.px4_sih import px4_ports
+
+    run = tmp_path / "run"
+    console = tmp_path / "console.log"
+    argv = swarm_argv("up", "paper", "--autopilot", "px4-sih", "--px4-dir", PX4_DIR,
+                      "--position-source", "uwb", "--duration", "30", "--start-timeout",
+                      "120", "--json", "--out", str(run))
+    heard: list[tuple[float, str, bool]] = []
+    stop = threading.Event()
+    listener: threading.Thread | None = None
+    obs = None
+    with open(console, "wb") as err:
+        up = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=err, start_new_session=True)
+    try:
+        wait_for("the start", lambda: "sent start" in console.read_text(errors="replace"),
+                 RUN_TIMEOUT_S, 1.0)
+        bridge = child_argv(run, "bridge-uav2")
+        assert bridge is not None
+        obs = Observer(bridge[bridge.index("--connect") + 1], "paper")
+        wait_for("every agent tracking", lambda: len(obs.status) == 4 and all(
+            s.mode == "track" for s in obs.status.values()), 30)
+        time.sleep(5.0)  # the leader under way
+        instance = int(child_argv(run, "sitl-uav2")[2])  # px4 -i N -d ...
+        pid = pid_of(bridge)
+        assert pid is not None
+        t_kill_ns = time.time_ns()
+        os.kill(pid, signal.SIGKILL)
+        killed = time.monotonic()
+        listener = threading.Thread(target=_modes_heard, daemon=True,
+                                    args=(px4_ports(instance)["bridge"], stop, heard))
+        listener.start()
+        st = wait_for("uav2 holding for its bridge", lambda: (
+            obs.status.get("uav2") if obs.status["uav2"].hold_reason == "own bridge gone"
+            else None), 10)
+        assert st.mode == "hold"
+        for agent in ("uav3", "uav4"):  # they sense uav2: they hold with it
+            wait_for(f"{agent} holding", lambda a=agent: obs.status[a].mode == "hold", 10)
+        out, _ = up.communicate(timeout=RUN_TIMEOUT_S)
+    finally:
+        stop.set()
+        if listener is not None:
+            listener.join(5)
+        if obs is not None:
+            obs.close()
+        stop_group(up)
+    try:
+        verdict = json.loads([ln for ln in out.decode().splitlines() if ln.strip()][-1])
+        assert verdict["exit_code"] == 1
+        assert any(f.startswith("bridge-uav2 exited in flight") for f in verdict["failures"])
+        assert verdict["links_held"] is True, verdict["min_margin_m"]  # holding broke nothing
+        assert "uav2 was not landed" in console.read_text(errors="replace")
+        # PX4 by itself: out of OFFBOARD into Hold within ~COM_OF_LOSS_T, still armed
+        after = [(t - killed, mode, armed) for t, mode, armed in heard]
+        held = [x for x in after if x[1] == "AUTO.LOITER" and x[2]]
+        assert held and held[0][0] < 5.0, after[:10]
+        assert "Failsafe activated" in (run / "logs" / "sitl-uav2.log").read_text()
+        # and it holds there: its true position (the simulated tag from SIH's ground
+        # truth) at rest from 4 s after the kill for 8 s
+        from logs._mcapio import open_recording
+        from logs.report import load_flight
+
+        with open_recording(verdict["mcap"]) as rec:
+            fd = load_flight(rec)
+        poses = fd.poses["uav2"]
+        sel = ((poses.t_ns >= t_kill_ns + 4_000_000_000)
+               & (poses.t_ns <= t_kill_ns + 12_000_000_000))
+        pos = poses.values[sel]
+        assert len(pos) > 100, len(pos)
+        drift_m = float(np.hypot(*(pos[-1] - pos[0])))
+        assert drift_m < 0.5, drift_m
+    finally:
+        no_process_left(run)
