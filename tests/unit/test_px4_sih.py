@@ -204,3 +204,63 @@ def test_the_bridge_pull_toward_a_hold_point_is_bounded() -> None:
     far = _pull((10.0, 0.0, 5.0), (0.0, 0.0, 5.0))
     assert far == pytest.approx((PULL_MAX_MPS, 0.0, 0.0))
     assert _pull((1.0, 1.0, 1.0), (1.0, 1.0, 1.0)) == (0.0, 0.0, 0.0)
+
+
+def test_px4_setpoints_climb_straight_up_then_hold_where_the_climb_ended() -> None:
+    from bridges._mav_px4 import CLIMB_MIN_MPS, PULL_MAX_MPS, Px4Setpoints
+
+    sp = Px4Setpoints(climb_mps=1.0)
+    sp.climb_to = 5.0
+    # climbing: straight up whatever the watchdog's velocity, slowing near the altitude
+    assert sp.shape((0.0, 0.0, 0.0), None) == (0.0, 0.0, 1.0)
+    assert sp.shape((0.0, 0.0, 0.0), (1.5, -2.0, 1.0)) == (0.0, 0.0, 1.0)
+    assert sp.shape((0.0, 0.0, 0.0), (1.5, -2.0, 4.6)) == pytest.approx((0.0, 0.0, 0.4))
+    assert sp.shape((0.0, 0.0, 0.0), (1.5, -2.0, 4.99)) == (0.0, 0.0, CLIMB_MIN_MPS)
+    sp.climb_to = None
+    # the climb is over: a zero velocity holds the point where it began (not the ground)
+    assert sp.shape((0.0, 0.0, 0.0), (1.5, -2.0, 4.9)) == (0.0, 0.0, 0.0)
+    back = sp.shape((0.0, 0.0, 0.0), (1.8, -2.0, 4.9))
+    assert back == pytest.approx((-0.3, 0.0, 0.0))
+    far = sp.shape((0.0, 0.0, 0.0), (11.5, -2.0, 4.9))
+    assert far == pytest.approx((-PULL_MAX_MPS, 0.0, 0.0))
+    # a command passes unchanged and forgets the hold point; the next zero holds anew
+    assert sp.shape((0.5, 0.0, 0.0), (11.5, -2.0, 4.9)) == (0.5, 0.0, 0.0)
+    assert sp.shape((0.0, 0.0, 0.0), (12.0, -2.0, 4.9)) == (0.0, 0.0, 0.0)
+    # no local position yet: nothing to hold, the velocity passes
+    fresh = Px4Setpoints(climb_mps=1.0)
+    assert fresh.shape((0.0, 0.0, 0.0), None) == (0.0, 0.0, 0.0)
+
+
+def test_px4_pre_arm_check_and_estimator_health_from_telemetry() -> None:
+    """SYS_STATUS's PREARM_CHECK bit and ESTIMATOR_STATUS's flags, as PX4 sends them,
+    fold into the bridge's telemetry and its VehicleState.ekf_ok."""
+    from bridges._mav import LinkCounters, ekf_ready
+    from bridges._mav_telemetry import AutopilotTelemetry
+
+    R = mavlink2
+    mav = R.MAVLink(None, 11, 1)
+
+    def parsed(msg):  # through the real encoder and parser, as from the wire
+        return R.MAVLink(None, 0, 0).parse_buffer(msg.pack(mav))[0]
+
+    ap = AutopilotTelemetry("uav1")
+    ap.handle(parsed(mav.heartbeat_encode(2, R.MAV_AUTOPILOT_PX4, 0, 0, 3)))
+    assert ap.autopilot == "px4" and ap.tel.prearm_ok is None
+    prearm = R.MAV_SYS_STATUS_PREARM_CHECK
+
+    def sys_status(health: int):
+        return mav.sys_status_encode(prearm, prearm, health, 0, 12000, -1, -1, 0, 0, 0, 0,
+                                     0, 0)
+
+    ap.handle(parsed(sys_status(0)))
+    assert ap.tel.prearm_ok is False
+    ap.handle(parsed(sys_status(prearm)))
+    assert ap.tel.prearm_ok is True
+    state = ap.vehicle_state(1, origin=None, counters=LinkCounters(), watchdog="start",
+                             since_mono=0.0)
+    assert state.ekf_ok is None  # no estimator report yet
+    flags = 0x1FF & ~R.ESTIMATOR_CONST_POS_MODE
+    ap.handle(parsed(mav.estimator_status_encode(0, flags, 0, 0, 0, 0, 0, 0, 0, 0)))
+    state = ap.vehicle_state(2, origin=None, counters=LinkCounters(), watchdog="start",
+                             since_mono=0.0)
+    assert state.ekf_ok is ekf_ready(flags)
