@@ -278,6 +278,58 @@ def _stats_ms(values_ns: Sequence[int]) -> dict[str, float] | None:
             "p99": float(np.percentile(arr, 99)), "max": float(arr.max()), "n": len(arr)}
 
 
+#: a sample clock running this far from the recorder's is a simulated one (--speed != 1)
+CLOCK_RATE_TOLERANCE = 0.05
+
+
+def sample_clock_rate(meta: Sequence[tuple[int, str, str, int, int]]) -> float | None:
+    """How fast an agent's sample stamps (``src_t_ns``) run against the recorder's clock.
+
+    Fitted over the agent's cmds (``src`` against the recorder's ``log_ns``): 1 for real
+    time, ``--speed`` for simulated vehicles at another speed (their stamps are simulated
+    time). None with less than 2 s of stamped cmds.
+    """
+    pts = np.array([(log_ns, src) for log_ns, _m, _r, _t, src in meta if src], dtype=np.float64)
+    if len(pts) < 2 or pts[-1, 0] - pts[0, 0] < 2e9:
+        return None
+    slope = np.polyfit(pts[:, 0] - pts[0, 0], pts[:, 1] - pts[0, 1], 1)[0]
+    return float(slope)
+
+
+def _latencies(fd: FlightData, log: list[str]) -> dict[str, dict[str, float] | None]:
+    """The report's latency figures, ms (see the module docstring).
+
+    "pipeline": uwb sample seen by the recorder -> its cmd seen by the recorder, both on
+    the recorder's clock, so it is right whatever the senders' clocks (or --speed) are.
+    "step" (the agent's cmd stamp minus its sample's stamp) and "uwb_to_recorder" compare
+    a sample's stamp with other clocks, which holds only while the sample clock runs at
+    real time. Where it does not (simulated vehicles at --speed != 1) the step is taken
+    from the recorder's arrival of the sample instead, and uwb_to_recorder is left out.
+    """
+    step, e2e, pipeline = [], [], []
+    for agent, meta in fd.cmd_meta.items():
+        uwb_seen = fd.uwb_log.get(agent, {})
+        rate = sample_clock_rate(meta)
+        scaled = rate is not None and abs(rate - 1.0) > CLOCK_RATE_TOLERANCE
+        if scaled:
+            log.append(f"          {agent}'s sample stamps run at {rate:.2f}x the recorder's "
+                       "clock (simulated time): its step latency is timed from the "
+                       "recorder's arrival of each sample")
+        for log_ns, _mode, _reason, t_ns, src in meta:
+            if not src:
+                continue
+            seen_ns = uwb_seen.get(src)
+            if seen_ns is not None:
+                pipeline.append(log_ns - seen_ns)
+            if not scaled:
+                step.append(t_ns - src)
+                e2e.append(log_ns - src)
+            elif seen_ns is not None:
+                step.append(t_ns - seen_ns)
+    return {"pipeline": _stats_ms(pipeline), "step": _stats_ms(step),
+            "uwb_to_recorder": _stats_ms(e2e)}
+
+
 @dataclass
 class Verdict:
     """The report's verdict (see :meth:`as_dict` for the JSON keys)."""
@@ -405,20 +457,7 @@ def compute_verdict(fd: FlightData, margins: list[EdgeMargins] | None = None,
         expected = int(uniq[-1] - uniq[0] + 1)
         loss[key] = {"received": len(seq), "lost": expected - len(uniq),
                      "duplicates": len(seq) - len(uniq)}
-    step, e2e, pipeline = [], [], []
-    for agent, meta in fd.cmd_meta.items():
-        uwb_seen = fd.uwb_log.get(agent, {})
-        for log_ns, _mode, _reason, t_ns, src in meta:
-            if src:
-                step.append(t_ns - src)
-                e2e.append(log_ns - src)
-                if src in uwb_seen:
-                    pipeline.append(log_ns - uwb_seen[src])
-    # "pipeline": uwb sample seen by the recorder -> its cmd seen by the recorder, both on
-    # the recorder's clock, so it is right whatever the senders' clocks (or --speed) are.
-    # "step" and "uwb_to_recorder" compare sender stamps and hold only for one clock.
-    latency = {"pipeline": _stats_ms(pipeline), "step": _stats_ms(step),
-               "uwb_to_recorder": _stats_ms(e2e)}
+    latency = _latencies(fd, log)
     samples = sum(len(p.t_ns) for p in fd.poses.values())
     return Verdict(held, per_edge, min_margin, min_dist, max_speed, events, log, loss, latency,
                    samples, fd.invalid_samples)

@@ -199,3 +199,42 @@ def test_links_are_judged_from_the_first_track_command_to_the_landing() -> None:
     for track, land in ((None, 7), (2, None), (None, None)):
         v = report.compute_verdict(flight(track, land))
         assert not v.links_held["uav3>uav4"] and v.links_held["uav2>uav3"]
+
+
+def _write_timed(path: Path, speed: float) -> None:
+    """uav1 of paper: a sample every 20 ms of wall time stamped on a clock running ``speed``
+    times wall time (the simulated vehicles' clock), its cmd 2 ms (wall) after it."""
+    from swarm.messages import VelocityCmd
+
+    uwb, cmd = keys.agent_key("paper", "uav1", "uwb"), keys.agent_key("paper", "uav1", "cmd")
+    ms = 1_000_000
+    with open(path, "wb") as f:
+        w = RecordingWriter(f, swarm="paper")
+        for i in range(300):
+            wall = T0 + i * 20 * ms
+            stamp = T0 + round(i * 20 * ms * speed)
+            w.write_sample(uwb, encode(Uwb(agent="uav1", t_ns=stamp, seq=i,
+                                           pos_m=(0.0, 0.0, 1.0), err_m=0.1)), wall + ms)
+            w.write_sample(cmd, encode(VelocityCmd(
+                agent="uav1", t_ns=wall + 3 * ms, seq=i, vel_mps=(0.0, 0.0, 0.0),
+                yaw_rate_radps=0.0, mode="track", reason="", src_t_ns=stamp)), wall + 4 * ms)
+        w.finish()
+
+
+@pytest.mark.parametrize("speed", [1.0, 4.0])
+def test_latencies_are_right_at_any_speed(tmp_path: Path, speed: float) -> None:
+    """At --speed 4 the samples' stamps are simulated time: the step latency must still be
+    the 2 ms the agent took, not stamp differences across two clocks (once −676,729 ms)."""
+    path = tmp_path / "t.mcap"
+    _write_timed(path, speed)
+    with open_recording(path) as rec:
+        fd = report.load_flight(rec, load_scenario("paper"))
+    assert report.sample_clock_rate(fd.cmd_meta["uav1"]) == pytest.approx(speed, rel=1e-6)
+    v = report.compute_verdict(fd)
+    assert v.latency_ms["pipeline"]["p50"] == pytest.approx(3.0)
+    assert v.latency_ms["step"]["p50"] == pytest.approx(3.0 if speed == 1 else 2.0)
+    if speed == 1:
+        assert v.latency_ms["uwb_to_recorder"]["p50"] == pytest.approx(4.0)
+    else:
+        assert v.latency_ms["uwb_to_recorder"] is None
+        assert any("4.00x the recorder's clock" in line for line in v.event_log)
