@@ -488,7 +488,7 @@ class AgentCore:
             out_reason = f"{out_reason}; {reason}"  # say what would hold it once started
         self._last_mode, self._last_reason = mode, out_reason
 
-        ux, uy = float(result.cmd_xy[0]), float(result.cmd_xy[1])
+        ux, uy = float(result.cmd_xy_mps[0]), float(result.cmd_xy_mps[1])
         cmd = VelocityCmd(
             agent=cfg.agent_id,
             t_ns=wall_ns,
@@ -502,7 +502,7 @@ class AgentCore:
             ref_t0_ns=self.start_t0_ns,
         )
         self._seq.cmd += 1
-        fp, fv = result.filtered_xy, result.vel_est_xy
+        fp, fv = result.filtered_xy_m, result.vel_est_xy_mps
         pose = Pose(
             agent=cfg.agent_id,
             t_ns=wall_ns,
@@ -648,7 +648,7 @@ class AgentCore:
                     sector=int(self.config.sectors[k]),
                     margins_m=(margins[0], margins[1], margins[2], margins[3]),
                     inside_sector=bool(res.inside_sector[k]),
-                    inside_approx=bool(res.inside_approx[k]),
+                    inside_approx=bool(res.inside_s_tilde[k]),
                     in_collision=bool(res.in_collision[k]),
                     energy=energy,
                 )

@@ -59,6 +59,7 @@ __all__ = [
     "assign_sectors",
     "in_approx",
     "in_sector",
+    "in_sector_xy",
     "iou_closed_form",
     "iou_monte_carlo",
     "kappa_min",
@@ -299,6 +300,19 @@ def in_sector(
     r = np.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2)
     along = d[..., 0] * np.cos(theta) + d[..., 1] * np.sin(theta)
     return (r <= rho) & (along >= r * math.cos(beta / 2.0))
+
+
+def in_sector_xy(  # noqa: PLR0917 - the per-step fast path, positional for speed
+    dx_m: float, dy_m: float, cos_theta: float, sin_theta: float, cos_half_beta: float,
+    radius_m: float,
+) -> bool:
+    """:func:`in_sector` for one point in plain floats (the agent's per-step path).
+
+    (dx_m, dy_m) = x − apex, world frame, m; (cos_theta, sin_theta) the sector axis h;
+    cos_half_beta = cos(β/2); radius_m = ρ_s. The same expressions as :func:`in_sector`.
+    """
+    r = math.sqrt(dx_m * dx_m + dy_m * dy_m)
+    return r <= radius_m and (dx_m * cos_theta + dy_m * sin_theta) >= r * cos_half_beta
 
 
 def _margins_sector_frame(p: np.ndarray, offsets: np.ndarray, radii: np.ndarray) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""Unit tests of swarm/control.py: barrier gradients, clamp, collision term, the two
+"""Unit tests of the swarm/control/ package: barrier gradients, clamp, collision term, the two
 command entry points, saturation, filter, references, grid pair finder, AgentController."""
 
 from __future__ import annotations
@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 
 from swarm import control as C
 from swarm import fov
+from swarm.control.kernel import saturate_xy
 
 PARAMS = C.ControlParams()
 finite = st.floats(allow_nan=False, allow_infinity=False)
@@ -308,7 +309,7 @@ def test_saturation_invariants(ux, uy, px, py, dt):
     step = p.a_max_mps2 * min(dt, C.MAX_LIMITER_DT_S)
     assert np.linalg.norm(out - prev) <= step * (1 + 1e-12) + 1e-15
     # the plain-float path gives the same numbers
-    fx, fy, _ = C._saturate_xy(ux, uy, px, py, dt, p)
+    fx, fy, _ = saturate_xy(ux, uy, px, py, dt, p)
     assert (fx, fy) == (out[0], out[1])
 
 
@@ -424,7 +425,7 @@ def test_controller_matches_agent_command_and_fov_diagnostics():
         th = yaw + mounts[e]
         np.testing.assert_allclose(r.margins_m[e], fov.margins_m(nbrs[t], own, th, vp), atol=1e-12)
         assert r.inside_sector[e] == fov.in_sector(nbrs[t], own, th, vp.beta_rad, vp.radius_m)
-        assert r.inside_approx[e] == fov.in_approx(nbrs[t], own, th, vp)
+        assert r.inside_s_tilde[e] == fov.in_approx(nbrs[t], own, th, vp)
     assert r.in_collision.tolist() == [False, False]
 
 
@@ -532,3 +533,40 @@ def test_look_ahead_out_of_range_is_refused(bad):
 
     with pytest.raises(C.ControlError, match="predict_s"):
         dataclasses.replace(PARAMS, predict_s=bad)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_kernel_equals_law_bit_for_bit(seed):
+    """The scalar kernel (the agent's path) evaluates the vectorised law's expressions in
+    the same order: per edge its gradient sum, energy, clamp flag and margins equal those of
+    fov_gradient and swarm_command_detail exactly, on random configurations (clamped ones
+    included: targets anywhere within 1.5 ρ_s)."""
+    from swarm.control import kernel
+
+    rng = np.random.default_rng(seed)
+    clamped_seen = 0
+    for _ in range(300):
+        vp = fov.virtual_points(rng.uniform(0.4, math.pi), rng.uniform(1.0, 10.0),
+                                kappa=rng.uniform(0.9, 2.0))
+        eps = float(rng.uniform(0.001, 0.2))
+        params = C.ControlParams(k_fov=float(rng.uniform(0.5, 5.0)), eps_frac=eps,
+                                 collision=False)
+        wo = fov.world_offsets(vp, rng.uniform(-math.pi, math.pi))
+        pi = rng.normal(0.0, 5.0, 2)
+        pj = pi + rng.uniform(-1.5, 1.5, 2) * vp.radius_m
+        ref = C.fov_gradient(pi, pj[None], wo[None], vp.radii_m[None], eps)
+        law = C.swarm_command_detail(np.stack([pi, pj]), np.array([[0, 1]]), wo[None],
+                                     vp.radii_m[None], params)
+        points = kernel.edge_points_xy(wo.reshape(8).tolist(), vp.radii_m.tolist(), eps)
+        gx, gy, energy, clamped, d2s = kernel.edge_terms_xy(*pi.tolist(), *pj.tolist(), points)
+        g = ref.grad_m[0]
+        assert gx == -(((g[0, 0] + g[1, 0]) + g[2, 0]) + g[3, 0])
+        assert gy == -(((g[0, 1] + g[1, 1]) + g[2, 1]) + g[3, 1])
+        assert energy == law.energy[0]
+        assert clamped == bool(ref.clamped[0].any()) == bool(law.clamped[0])
+        assert [d - r * r for d, r in zip(d2s, vp.radii_m.tolist(), strict=True)] \
+            == ref.s_m2[0].tolist()
+        assert kernel.margins_xy(d2s, vp.radii_m.tolist()) == law.margins_m[0].tolist()
+        assert (params.k_fov * gx, params.k_fov * gy) == tuple(law.u_mps[0].tolist())
+        clamped_seen += clamped
+    assert 0 < clamped_seen < 300

@@ -1,0 +1,204 @@
+"""The per-agent fast path of the law: plain Python floats, one agent, its k edges.
+
+The same floating-point expressions as the vectorised reference in
+:mod:`swarm.control.law`, in the same order, so the two agree bit for bit per term (a
+test checks it on random configurations). On arrays of 4 points plain floats are several
+times faster than numpy: this runs in the agent's uwb -> cmd path.
+
+Each edge's four virtual points come as *points*: ``(ox, oy, r2, eps, inside)`` per q,
+with (ox, oy) the world offset R(θ)o_q (m), r2 = ρ_q², eps = eps_frac·ρ_q² (m²) and
+``inside`` True for q = 1 (keep j inside its disk, s ≤ −ε) and False for q = 2..4
+(keep j outside theirs, s ≥ ε); :func:`edge_points_xy` builds them.
+
+Pure: numpy and the standard library only.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from swarm.control.params import MAX_LIMITER_DT_S, ControlParams, checked_array
+
+__all__ = [
+    "Point",
+    "agent_command",
+    "collision_xy",
+    "edge_points_xy",
+    "edge_terms_xy",
+    "margins_xy",
+    "saturate_xy",
+]
+
+#: One virtual point of an edge: (ox, oy, ρ², ε, inside); see the module docstring.
+Point = tuple[float, float, float, float, bool]
+
+
+def edge_points_xy(wo: Sequence[float], rad: Sequence[float], eps_frac: float) -> list[Point]:
+    """The four points of one edge from its world offsets ``wo`` (8,) flattened (m) and
+    radii ``rad`` (4,) (m), for the clamp fraction ``eps_frac``."""
+    out = []
+    for q in range(4):
+        r2 = rad[q] * rad[q]
+        out.append((wo[2 * q], wo[2 * q + 1], r2, eps_frac * r2, q == 0))
+    return out
+
+
+def edge_terms_xy(
+    px: float, py: float, tx: float, ty: float, points: Sequence[Point]
+) -> tuple[float, float, float, bool, list[float]]:
+    """One edge i→j: (Σ_q coef·diff_x, Σ_q coef·diff_y, energy Σ_q V^q, clamped, d²[4]).
+
+    (px, py) the sensing agent, (tx, ty) the target (ENU m); coef = 4/s³ with the clamped
+    s, so ∇V = −(gx, gy) (see :func:`swarm.control.law.fov_gradient`); d² (m²) the squared
+    distances ‖x_i^q − x_j‖² (for the margins).
+    """
+    gx = gy = energy = 0.0
+    clamped = False
+    d2s = []
+    for ox, oy, r2, eps, inside in points:
+        dx = (px + ox) - tx
+        dy = (py + oy) - ty
+        d2 = dx * dx + dy * dy
+        s = d2 - r2
+        if inside:
+            if s > -eps:
+                s = -eps
+                clamped = True
+        elif s < eps:
+            s = eps
+            clamped = True
+        ss = s * s
+        c = 4.0 / (ss * s)
+        gx += c * dx
+        gy += c * dy
+        energy += 1.0 / ss
+        d2s.append(d2)
+    return gx, gy, energy, clamped, d2s
+
+
+def margins_xy(d2s: Sequence[float], rad: Sequence[float]) -> list[float]:
+    """Margins (m, > 0 on the safe side) from an edge's d²[4] and radii ρ[4]:
+    ρ_1 − d_1 and d_q − ρ_q (q = 2..4), as :func:`swarm.fov.margins_m` defines them."""
+    return [
+        rad[0] - math.sqrt(d2s[0]),
+        math.sqrt(d2s[1]) - rad[1],
+        math.sqrt(d2s[2]) - rad[2],
+        math.sqrt(d2s[3]) - rad[3],
+    ]
+
+
+def collision_xy(
+    px: float, py: float, others: Sequence[tuple[float, float]], params: ControlParams
+) -> tuple[float, float, bool]:
+    """Σ −∇_{x_i} V_c over the others within R_c, plain floats; (ux, uy, clamped)."""
+    rc2 = params.r_c_m * params.r_c_m
+    rh2 = params.r_h_m * params.r_h_m
+    floor = rh2 + params.eps_frac * rh2
+    k_c = params.k_c
+    ux = 0.0
+    uy = 0.0
+    clamped = False
+    for ox, oy in others:
+        dx = px - ox
+        dy = py - oy
+        s = dx * dx + dy * dy
+        if s >= rc2:
+            continue
+        if s < floor:
+            clamped = True
+            sc = floor
+        else:
+            sc = s
+        a = rc2 - sc
+        b = sc - rh2
+        c2 = 2.0 * (-k_c * a * (sc + rc2 - 2.0 * rh2) / (b * b))
+        ux = ux - c2 * dx
+        uy = uy - c2 * dy
+    return ux, uy, clamped
+
+
+def saturate_xy(  # noqa: PLR0917 - the fast path
+    ux: float, uy: float, upx: float, upy: float, dt_s: float, params: ControlParams
+) -> tuple[float, float, bool]:
+    """Plain-float :func:`swarm.control.law.saturate_flags` for one agent: (ux, uy, limited)."""
+    limited = False
+    if not (math.isfinite(ux) and math.isfinite(uy)):
+        ux = uy = 0.0
+        limited = True
+    nrm = math.sqrt(ux * ux + uy * uy)
+    vmax = params.v_max_mps
+    if nrm > vmax:
+        f = vmax / nrm
+        ux *= f
+        uy *= f
+        limited = True
+    step = params.a_max_mps2 * min(max(dt_s, 0.0), MAX_LIMITER_DT_S)
+    dx = ux - upx
+    dy = uy - upy
+    dn = math.sqrt(dx * dx + dy * dy)
+    if dn > step:
+        f = step / dn
+        ux = upx + dx * f
+        uy = upy + dy * f
+        limited = True
+    return ux, uy, limited
+
+
+def agent_command(  # noqa: PLR0917 - positional order fixed by API.md
+    pos_m: object,
+    nbr_pos_m: object,
+    offsets_world_m: object,
+    radii_m: object,
+    others_pos_m: object,
+    params: ControlParams,
+    *,
+    u_ref_mps: object | None = None,
+    attraction: Sequence[tuple[object, float]] = (),
+) -> np.ndarray:
+    """Raw command (2,) m/s of one agent, before saturation (MATH.md §3), on this fast path.
+
+    pos_m (2,) own position; nbr_pos_m (k,2) its out-neighbours (the targets of its k
+    edges, in edge order); offsets_world_m (k,4,2) the virtual-point offsets of the
+    assigned sectors rotated into ENU; radii_m (k,4); others_pos_m (c,2) every other
+    agent considered for collision avoidance (only those within R_c act; ignored when
+    params.collision is False); u_ref_mps (2,) added as is (leader reference);
+    attraction: (target position (2,), gain k) pairs adding k·(x_j − x_i).
+    All ENU metres.
+    """
+    p = checked_array("pos_m", pos_m, (2,))
+    nb = checked_array("nbr_pos_m", nbr_pos_m, (None, 2))
+    k = nb.shape[0]
+    off = checked_array("offsets_world_m", offsets_world_m, (k, 4, 2)).reshape(k, 8).tolist()
+    rad = checked_array("radii_m", radii_m, (k, 4)).tolist()
+    oth = checked_array("others_pos_m", others_pos_m, (None, 2)).tolist()
+    px, py = float(p[0]), float(p[1])
+    ux = 0.0
+    uy = 0.0
+    kf = params.k_fov
+    for e, (tx, ty) in enumerate(nb.tolist()):
+        points = edge_points_xy(off[e], rad[e], params.eps_frac)
+        gx, gy, _, _, _ = edge_terms_xy(px, py, tx, ty, points)
+        ux = ux + kf * gx
+        uy = uy + kf * gy
+    if params.collision and oth:
+        cx, cy, _ = collision_xy(px, py, oth, params)
+        ux = ux + cx
+        uy = uy + cy
+    if attraction:
+        ax = 0.0
+        ay = 0.0
+        for tgt, gain in attraction:
+            t = checked_array("attraction target", tgt, (2,))
+            ax = ax + float(gain) * (float(t[0]) - px)
+            ay = ay + float(gain) * (float(t[1]) - py)
+        ux = ux + ax
+        uy = uy + ay
+    if u_ref_mps is not None:
+        r = checked_array("u_ref_mps", u_ref_mps, (2,))
+        ux = ux + float(r[0])
+        uy = uy + float(r[1])
+    return np.array([ux, uy])
+
