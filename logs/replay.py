@@ -8,7 +8,7 @@ see a replay as they see a live swarm. ``--start``/``--end`` cut the recording (
 from its first message), ``--topics GLOB`` (repeatable; fnmatch on the key) selects keys.
 
 ``--verify`` re-runs each agent's :class:`swarm.control.AgentController` (built exactly as
-the daemon builds it, :func:`agents.daemon.build_controller`) on that agent's recorded
+the daemon builds it, from :func:`swarm.plan.plan_for`) on that agent's recorded
 inputs, one step per recorded control-step command (``cmd.src_t_ns != 0``; the daemon's
 timer holds carry 0 and are skipped): the own position sample with ``t_ns ==
 cmd.src_t_ns`` (``uwb``, or the ``state``'s ``scenario_pos_m``), the neighbour poses named
@@ -30,12 +30,15 @@ import threading
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from logs._mcapio import McapFormatError, RawMessage, Recording, open_recording
 from swarm import keys as _keys
 from swarm import messages as _msgs
 from swarm.process import catch_stop_signals
+
+if TYPE_CHECKING:
+    from swarm.config import Scenario
 
 __all__ = [
     "AgentVerify",
@@ -119,7 +122,7 @@ def replay(rec: Recording, put: Any, *, speed: float = 1.0, start_s: float | Non
 
 
 # ------------------------------------------------------------------------- verify
-def load_recorded_scenario(rec: Recording, override: str | None = None) -> Any:
+def load_recorded_scenario(rec: Recording, override: str | None = None) -> Scenario:
     """The scenario: ``override`` (name or path) or the recording's attachment.
 
     Raises ValueError when there is neither (naming the file) or it does not parse.
@@ -197,9 +200,9 @@ def _decoded(rec: Recording) -> dict[tuple[str, str], list[Any]]:
     return out
 
 
-def verify(rec: Recording, scenario: Any) -> VerifyReport:
+def verify(rec: Recording, scenario: Scenario) -> VerifyReport:
     """Re-run every agent's controller on its recorded inputs (see the module docstring)."""
-    from agents.daemon import build_controller
+    from swarm.plan import controller_for, plan_for
 
     data = _decoded(rec)
     report = VerifyReport({})
@@ -214,12 +217,13 @@ def verify(rec: Recording, scenario: Any) -> VerifyReport:
                      for m in states if m.scenario_pos_m is not None}
         state_yaw = {m.seq: m.yaw_rad for m in states}
         poses: dict[str, dict[int, Any]] = {}
-        ctrl = build_controller(scenario, agent)
+        agent_plan = plan_for(scenario, agent)
+        ctrl = controller_for(agent_plan)
         t0_ns: int | None = None
         prev_seq = -1
         for cmd in cmds:
             if cmd.seq < prev_seq:  # the agent restarted: a new filter and a new start
-                ctrl = build_controller(scenario, agent)
+                ctrl = controller_for(agent_plan)
                 t0_ns = None
             prev_seq = cmd.seq
             own = uwb.get(cmd.src_t_ns)

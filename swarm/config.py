@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from swarm import control, fov
 from swarm.errors import SwarmError
 from swarm.keys import validate_id
 from swarm.sim import (
@@ -310,11 +311,9 @@ class Scenario:
         """(E, 2) int64 edge list, 0-based (i senses j)."""
         return np.array(self.edges, dtype=np.int64).reshape(-1, 2)
 
-    def sector_geoms(self) -> list[list[Any]]:
+    def sector_geoms(self) -> list[list[fov.SectorGeom]]:
         """Per agent, its sectors as ``swarm.fov.SectorGeom`` (virtual points built)."""
-        from swarm import fov
-
-        out: list[list[Any]] = []
+        out: list[list[fov.SectorGeom]] = []
         for a in self.agents:
             out.append(
                 [
@@ -334,16 +333,12 @@ class Scenario:
 
     def edge_sectors(self) -> np.ndarray:
         """(E,) sector index per edge, assigned at t₀ from start positions (MATH.md §2)."""
-        from swarm import fov
-
         return fov.assign_sectors(
             self.start_positions_m(), self.yaws_rad(), self.sector_geoms(), self.edges_array()
         )
 
-    def control_params(self) -> Any:
+    def control_params(self) -> control.ControlParams:
         """The ``swarm.control.ControlParams`` of this scenario."""
-        from swarm import control
-
         return control.ControlParams(
             k_fov=self.fov.k_fov,
             eps_frac=self.fov.eps_frac,
@@ -781,7 +776,7 @@ def parse_scenario(text: str, *, source: str = "<string>", force: bool = False) 
 
 def _check_graph(scenario: Scenario, source: str) -> None:
     """Refuse an unstable graph and edges whose target starts outside s̃."""
-    from swarm import fov, topology
+    from swarm import topology
 
     if scenario.edges:
         report = topology.stability_report(scenario.n, scenario.edges_array())

@@ -34,12 +34,15 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from swarm import control, fov
+from swarm import control, fov, plan
 from swarm.errors import SwarmError
+
+if TYPE_CHECKING:  # swarm.config imports this module (the vehicle model's parameters)
+    from swarm.config import Scenario
 
 __all__ = [
     "ARDUCOPTER_KEYS",
@@ -700,71 +703,48 @@ class SimSetup:
         return [f"{self.ids[i]}>{self.ids[j]}" for i, j in self.edges.tolist()]
 
 
-def _reference_from_config(ref: Any) -> control.Reference:
-    kind = ref.kind
-    if kind == "cosine":
-        return control.Reference.cosine(
-            amplitude_mps=float(ref.amplitude_mps),
-            omega_radps=2.0 * math.pi / float(ref.period_s),
-            axis=(float(ref.axis[0]), float(ref.axis[1])),
-        )
-    if kind == "constant":
-        return control.Reference.constant((float(ref.vel_mps[0]), float(ref.vel_mps[1])))
-    if kind == "waypoints":
-        return control.Reference.waypoints(ref.waypoints_m, speed_mps=float(ref.speed_mps))
-    raise SimError(f"reference.kind {kind!r} is not one of cosine, constant, waypoints")
-
-
 def setup_from_scenario(
-    scenario: Any,
+    scenario: Scenario,
     *,
     duration_s: float | None = None,
     seed: int | None = None,
     leader_v_max_mps: float | None = None,
 ) -> SimSetup:
-    """Arrays for :func:`simulate_setup` from a ``swarm.config.Scenario``.
-
-    Sectors are assigned at t₀ (MATH.md §2); for a scenario loaded with ``force`` an edge
-    whose target starts in no s̃ gets the sector with the nearest axis (it will be
-    reported broken at t = 0). ``leader_v_max_mps`` caps the leaders' speed (default: the
-    scenario's ``limits.leader_v_max_mps`` if it has one, else ``limits.v_max_mps``).
+    """Arrays for :func:`simulate_setup` from a scenario, per edge from the agents'
+    plans (:func:`swarm.plan.plans_for`: the sector assigned at t₀, MATH.md §2; an edge
+    whose target starts in no s̃, possible in a scenario loaded with ``force``, is a
+    :class:`swarm.plan.PlanError` naming it). ``leader_v_max_mps`` caps the leaders'
+    speed (default: the scenario's ``limits.leader_v_max_mps`` if it has one, else
+    ``limits.v_max_mps``).
     """
     n = scenario.n
-    pos0 = scenario.start_positions_m()
-    yaw = scenario.yaws_rad()
     edges = scenario.edges_array()
-    geoms = scenario.sector_geoms()
-    table = fov.sector_table(pos0, yaw, geoms, edges)
-    k = table.choice()
-    if np.any(k < 0):
-        nearest = np.argmin(np.where(table.present, table.axis_error_rad, np.inf), axis=1)
-        k = np.where(k < 0, nearest, k)
     E = edges.shape[0]
     off = np.zeros((E, 4, 2))
     rad = np.zeros((E, 4))
     mount = np.zeros(E)
     beta = np.zeros(E)
     rho = np.zeros(E)
-    for e, (i, _j) in enumerate(edges.tolist()):
-        sg = geoms[i][int(k[e])]
-        off[e] = sg.vp.offsets_m
-        rad[e] = sg.vp.radii_m
-        mount[e] = sg.mount_rad
-        beta[e] = sg.vp.beta_rad
-        rho[e] = sg.vp.radius_m
+    for p in plan.plans_for(scenario):
+        for e, out in zip(p.edge_indices, p.out_edges, strict=True):
+            off[e] = out.offsets_sector_m
+            rad[e] = out.radii_m
+            mount[e] = out.mount_rad
+            beta[e] = out.sector_beta_rad()
+            rho[e] = out.radii_m[0]  # ρ_1 = ρ_s in both constructions
     params = scenario.control_params()
     leaders = tuple(scenario.leader_indices)
     lv = leader_v_max_mps
     if lv is None:
-        lv = getattr(scenario.limits, "leader_v_max_mps", None)
+        lv = scenario.limits.leader_v_max_mps
     vmax = np.full(n, params.v_max_mps)
     if lv is not None:
         vmax[list(leaders)] = float(lv)
     att = scenario.attraction
     return SimSetup(
         ids=tuple(scenario.ids),
-        start_pos_m=pos0,
-        yaw_rad=yaw,
+        start_pos_m=scenario.start_positions_m(),
+        yaw_rad=scenario.yaws_rad(),
         edges=edges,
         offsets_sector_m=off,
         radii_m=rad,
@@ -772,7 +752,7 @@ def setup_from_scenario(
         beta_rad=beta,
         radius_m=rho,
         leaders=leaders,
-        reference=_reference_from_config(scenario.reference),
+        reference=plan.reference_for(scenario.reference),
         params=params,
         v_max_mps=vmax,
         vehicle_tau_s=float(scenario.vehicle.tau_s),
@@ -1061,13 +1041,13 @@ class _PairCoalescer:
 
 
 def simulate(
-    scenario: Any,
+    scenario: Scenario,
     *,
     duration_s: float | None = None,
     seed: int | None = None,
     leader_v_max_mps: float | None = None,
 ) -> SimResult:
-    """Simulate a ``swarm.config.Scenario`` (see :func:`setup_from_scenario`)."""
+    """Simulate a scenario (see :func:`setup_from_scenario`)."""
     return simulate_setup(
         setup_from_scenario(
             scenario, duration_s=duration_s, seed=seed, leader_v_max_mps=leader_v_max_mps

@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
-CORE = ("fov", "control", "topology", "sim", "errors")
+CORE = ("fov", "control", "topology", "sim", "plan", "errors")
 CONTROL = ("__init__", "params", "law", "kernel", "reference", "controller")
 CORE_FILES = tuple(
     sorted(

@@ -282,3 +282,11 @@ def test_bench_core_reports_every_figure(capsys):
     assert rows[0]["n"] == 4 and rows[0]["agent_steps_per_s"] > 0
     bench._print_table({"control": ctl, "sim": rows, "sim_cost_growth_100_to_1000": None})
     assert "agent-steps/s" in capsys.readouterr().out
+
+
+def test_paper_min_margin_is_pinned_bit_for_bit(paper):
+    """The batch simulator's result for the paper scenario, to the last bit: a restructure
+    of the law, the plan or the simulator must not change it (`swarm simulate paper
+    --json` prints the same number). The calibrated ArduCopter vehicle model and
+    a_max 1.0 m/s² (commit f561946) made it 0.4137670068674115 m."""
+    assert sim.simulate(paper).min_margin_m == 0.4137670068674115
