@@ -1055,6 +1055,230 @@ def simulate(
     )
 
 
+@dataclass(frozen=True, eq=False)
+class _EdgeGeom:
+    """Each edge's sector in the world frame (yaw held fixed, as in the paper), E edges:
+    src, dst (E,) agent indices; off_w (E,4,2) offsets R(θ)o_q (m); rad (E,4) radii;
+    cos_t, sin_t (E,) the sector axis; cos_half (E,) cos(β/2); rho_s (E,) ρ_s (m)."""
+
+    edges: np.ndarray
+    src: np.ndarray
+    dst: np.ndarray
+    off_w: np.ndarray
+    rad: np.ndarray
+    cos_t: np.ndarray
+    sin_t: np.ndarray
+    cos_half: np.ndarray
+    rho_s: np.ndarray
+
+    @classmethod
+    def of(cls, setup: SimSetup) -> _EdgeGeom:
+        edges = np.asarray(setup.edges, dtype=np.int64).reshape(-1, 2)
+        src, dst = edges[:, 0], edges[:, 1]
+        theta = setup.yaw_rad[src] + setup.mount_rad
+        c, s = np.cos(theta), np.sin(theta)
+        o = setup.offsets_sector_m
+        off_w = np.empty_like(o)
+        off_w[..., 0] = c[:, None] * o[..., 0] - s[:, None] * o[..., 1]
+        off_w[..., 1] = s[:, None] * o[..., 0] + c[:, None] * o[..., 1]
+        rad = np.ascontiguousarray(setup.radii_m, dtype=np.float64)
+        return cls(edges, src, dst, off_w, rad, c, s, np.cos(setup.beta_rad / 2.0),
+                   setup.radius_m)
+
+    def truth(self, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """On true positions pos (n,2): (margins (E,4), inside the sector (E,), inside s̃
+        (E,), the target's distance (E,) m)."""
+        src, dst = self.src, self.dst
+        diff = (pos[src][:, None, :] + self.off_w) - pos[dst][:, None, :]
+        d = np.sqrt(diff[..., 0] * diff[..., 0] + diff[..., 1] * diff[..., 1])
+        marg = d - self.rad
+        marg[:, 0] = -marg[:, 0]
+        r = pos[dst] - pos[src]
+        dist = np.sqrt(r[:, 0] * r[:, 0] + r[:, 1] * r[:, 1])
+        ins = (dist <= self.rho_s) & ((r[:, 0] * self.cos_t + r[:, 1] * self.sin_t)
+                                      >= dist * self.cos_half)
+        ina = np.all(marg >= 0.0, axis=1)
+        return marg, ins, ina, dist
+
+
+class _Law:
+    """The law as every agent runs it on its estimates, with the saturation: the leaders'
+    reference, the look-ahead, the vectorised law, the speed and change limits (with the
+    largest cap, then each agent's own v_max)."""
+
+    def __init__(self, setup: SimSetup, geom: _EdgeGeom) -> None:
+        n = setup.n
+        params = setup.params
+        self.setup = setup
+        self.geom = geom
+        self.params = params
+        self.leaders = np.array(setup.leaders, dtype=np.int64).tolist()
+        self.vmax = np.asarray(setup.v_max_mps, dtype=np.float64)
+        self.att_e = setup.attraction_edges if setup.attraction_edges.size else None
+        self.att_g = setup.attraction_gain if setup.attraction_edges.size else None
+        vmax_all = float(self.vmax.max()) if n else params.v_max_mps
+        self.sat_params = (
+            params
+            if vmax_all == params.v_max_mps
+            else control.ControlParams(**{**params.__dict__, "v_max_mps": vmax_all})
+        )
+        self.per_agent_cap = bool(np.any(self.vmax != vmax_all))
+        self.u_prev = np.zeros((n, 2))
+        self.u_ref = np.zeros((n, 2))
+
+    def command(
+        self, t: float, est: np.ndarray, vel_est: np.ndarray, cand: np.ndarray, dt_s: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, control.SwarmTerms]:
+        """(u (n,2) saturated, speed-limited (n,), accel-limited (n,), the law's terms) at
+        time t on the estimates est (n,2) with velocities vel_est (n,2); cand: the
+        collision candidate pairs."""
+        params = self.params
+        for i in self.leaders:
+            self.u_ref[i] = self.setup.reference.velocity_xy(t, est[i, 0], est[i, 1])
+        # the law's look-ahead (ControlParams.predict_s): on x̂ = x + T_p·v̂
+        law_pos = est + params.predict_s * vel_est if params.predict_s > 0 else est
+        g = self.geom
+        terms = control.swarm_command_detail(
+            law_pos,
+            g.edges,
+            g.off_w,
+            g.rad,
+            params,
+            u_ref_mps=self.u_ref,
+            attraction_edges=self.att_e,
+            attraction_gain=self.att_g,
+            pairs=cand,
+            check=False,
+        )
+        u, sp_lim, ac_lim = control.saturate_flags(terms.u_mps, self.u_prev, dt_s, self.sat_params)
+        if self.per_agent_cap:
+            vmax = self.vmax
+            nrm = np.sqrt(u[:, 0] * u[:, 0] + u[:, 1] * u[:, 1])
+            over = nrm > vmax
+            if np.any(over):
+                u[over] *= (vmax[over] / nrm[over])[:, None]
+                sp_lim = sp_lim | over
+        self.u_prev = u
+        return u, sp_lim, ac_lim, terms
+
+
+class _Events:
+    """The run's events: rising edges of each condition, coalesced (see _Coalescer)."""
+
+    def __init__(self, setup: SimSetup, geom: _EdgeGeom, dt_s: float) -> None:
+        n = setup.n
+        E = geom.edges.shape[0]
+        hold = max(1, round(EVENT_HOLDOFF_S / dt_s))
+        self.n = n
+        self.ids = setup.ids
+        self.names = setup.edge_names()
+        self.src = geom.src
+        self.r_h_m = setup.params.r_h_m
+        self.link = _Coalescer(E, hold)
+        self.sector = _Coalescer(E, hold)
+        self.clamp = _Coalescer(E, hold)
+        self.speed = _Coalescer(n, hold)
+        self.accel = _Coalescer(n, hold)
+        self.coll_soft = _PairCoalescer(n, hold)
+        self.coll_hard = _PairCoalescer(n, hold)
+        self.events: list[SimEvent] = []
+
+    def links(  # noqa: PLR0917 - private, one call site
+        self, k: int, t: float, marg: np.ndarray, ins: np.ndarray, ina: np.ndarray,
+        dist: np.ndarray, clamped: np.ndarray,
+    ) -> None:
+        """Link, sector and clamp events of step k (time t)."""
+        ids, names, src, events = self.ids, self.names, self.src, self.events
+        rise, _ = self.link.rising(~ina, k)
+        for e in rise.tolist():
+            q = int(np.argmin(marg[e]))
+            also = "" if ins[e] else "; also outside the true sector"
+            events.append(
+                SimEvent(
+                    float(t), "link_broken", ids[src[e]],
+                    f"{names[e]}: target left s̃ (q{q + 1} margin {marg[e, q]:.3f} m){also}",
+                )
+            )  # fmt: skip
+        rise, _ = self.sector.rising(~ins, k)
+        for e in rise.tolist():
+            events.append(
+                SimEvent(
+                    float(t), "sector_lost", ids[src[e]],
+                    f"{names[e]}: target outside the true sector (distance {dist[e]:.2f} m)",
+                )
+            )  # fmt: skip
+        rise, _ = self.clamp.rising(clamped, k)
+        for e in rise.tolist():
+            events.append(SimEvent(float(t), "clamp", ids[src[e]], f"{names[e]}: barrier clamp"))
+
+    def agents(  # noqa: PLR0917 - private, one call site
+        self, k: int, t: float, sp_lim: np.ndarray, ac_lim: np.ndarray, pairs: np.ndarray,
+        pdist: np.ndarray, pos: np.ndarray,
+    ) -> None:
+        """Saturation and collision events of step k (time t); pairs (P,2) within R_c on
+        the true positions pos, at distances pdist."""
+        ids, events, n = self.ids, self.events, self.n
+        for name, coal, flag in (("speed", self.speed, sp_lim), ("accel", self.accel, ac_lim)):
+            rise, _ = coal.rising(flag, k)
+            for i in rise.tolist():
+                events.append(SimEvent(float(t), "saturation", ids[i], f"{name} limit"))
+        if pairs.shape[0] or self.coll_soft.active.size:
+            for key in self.coll_soft.rising(pairs, k):
+                a, b = divmod(key, n)
+                dd = float(np.hypot(*(pos[a] - pos[b])))
+                events.append(
+                    SimEvent(
+                        float(t), "collision_radius", ids[a], f"{ids[a]}-{ids[b]} at {dd:.2f} m"
+                    )
+                )
+            hard = pairs[pdist < self.r_h_m] if pairs.shape[0] else pairs
+            for key in self.coll_hard.rising(hard, k):
+                a, b = divmod(key, n)
+                dd = float(np.hypot(*(pos[a] - pos[b])))
+                events.append(
+                    SimEvent(
+                        float(t), "collision", ids[a], f"{ids[a]}-{ids[b]} at {dd:.2f} m < r_h"
+                    )
+                )
+
+
+class _Series:
+    """The per-step time series of a run of T steps (n agents, E edges)."""
+
+    def __init__(self, T: int, n: int, E: int, dt_s: float) -> None:
+        self.t = np.arange(T) * dt_s
+        self.pos = np.empty((T, n, 2))
+        self.vel = np.empty((T, n, 2))
+        self.cmd = np.empty((T, n, 2))
+        self.est = np.empty((T, n, 2))
+        self.marg = np.empty((T, E, 4))
+        self.ins = np.empty((T, E), dtype=bool)
+        self.ina = np.empty((T, E), dtype=bool)
+        self.energy = np.empty((T, E))
+        self.clamped = np.empty((T, E), dtype=bool)
+        self.min_dist = np.empty(T)
+
+    def result(self, setup: SimSetup, events: _Events) -> SimResult:
+        return SimResult(
+            t_s=self.t,
+            pos_m=self.pos,
+            vel_mps=self.vel,
+            cmd_mps=self.cmd,
+            est_pos_m=self.est,
+            margins_m=self.marg,
+            inside_sector=self.ins,
+            inside_approx=self.ina,
+            energy=self.energy,
+            clamped=self.clamped,
+            min_distance_series_m=self.min_dist,
+            events=events.events,
+            ids=tuple(setup.ids),
+            edge_names=tuple(events.names),
+            name=setup.name,
+            seed=setup.seed,
+        )
+
+
 def simulate_setup(setup: SimSetup) -> SimResult:
     """Run the batch simulation described by ``setup``; deterministic for setup.seed.
 
@@ -1083,33 +1307,10 @@ def simulate_setup(setup: SimSetup) -> SimResult:
     dt_s = dt_ns * 1e-9
     uwb_ns = round(1e9 / uwb.rate_hz)
     steps = round(setup.duration_s / dt_s)
-    T = steps + 1
-
-    edges = np.asarray(setup.edges, dtype=np.int64).reshape(-1, 2)
-    E = edges.shape[0]
-    src, dst = edges[:, 0], edges[:, 1]
-    theta = setup.yaw_rad[src] + setup.mount_rad  # yaw is held fixed (as in the paper)
-    c, s = np.cos(theta), np.sin(theta)
-    o = setup.offsets_sector_m
-    off_w = np.empty_like(o)
-    off_w[..., 0] = c[:, None] * o[..., 0] - s[:, None] * o[..., 1]
-    off_w[..., 1] = s[:, None] * o[..., 0] + c[:, None] * o[..., 1]
-    rad = np.ascontiguousarray(setup.radii_m, dtype=np.float64)
-    cos_half = np.cos(setup.beta_rad / 2.0)
-    rho_s = setup.radius_m
-    leaders = np.array(setup.leaders, dtype=np.int64)
-    vmax = np.asarray(setup.v_max_mps, dtype=np.float64)
-    att_e = setup.attraction_edges if setup.attraction_edges.size else None
-    att_g = setup.attraction_gain if setup.attraction_edges.size else None
-    vmax_all = float(vmax.max()) if n else params.v_max_mps
-    # Saturate with the largest cap, then cap each agent at its own v_max.
-    sat_params = (
-        params
-        if vmax_all == params.v_max_mps
-        else control.ControlParams(**{**params.__dict__, "v_max_mps": vmax_all})
-    )
-    per_agent_cap = bool(np.any(vmax != vmax_all))
-
+    geom = _EdgeGeom.of(setup)
+    law = _Law(setup, geom)
+    events = _Events(setup, geom, dt_s)
+    out = _Series(steps + 1, n, geom.edges.shape[0], dt_s)
     pos = np.array(setup.start_pos_m, dtype=np.float64)
     vel = np.zeros((n, 2))
     vehicles = (
@@ -1117,39 +1318,11 @@ def simulate_setup(setup: SimSetup) -> SimResult:
         if setup.vehicle is None
         else vehicle_model(setup.vehicle, n, 2)
     )
-    u_prev = np.zeros((n, 2))
-    u_ref = np.zeros((n, 2))
-
-    t_out = np.arange(T) * dt_s
-    pos_out = np.empty((T, n, 2))
-    vel_out = np.empty((T, n, 2))
-    cmd_out = np.empty((T, n, 2))
-    est_out = np.empty((T, n, 2))
-    marg_out = np.empty((T, E, 4))
-    ins_out = np.empty((T, E), dtype=bool)
-    ina_out = np.empty((T, E), dtype=bool)
-    en_out = np.empty((T, E))
-    cl_out = np.empty((T, E), dtype=bool)
-    md_out = np.empty(T)
-
-    events: list[SimEvent] = []
-    ids = setup.ids
-    names = setup.edge_names()
-    hold = max(1, round(EVENT_HOLDOFF_S / dt_s))
-    link_c = _Coalescer(E, hold)
-    sector_c = _Coalescer(E, hold)
-    clamp_c = _Coalescer(E, hold)
-    speed_c = _Coalescer(n, hold)
-    accel_c = _Coalescer(n, hold)
-    coll_soft = _PairCoalescer(n, hold)
-    coll_hard = _PairCoalescer(n, hold)
-    rh = params.r_h_m
-
     iu = np.triu_indices(n, 1) if 2 <= n <= EXACT_MIN_DISTANCE_N else None
     next_uwb_ns = 0
-    for k in range(T):
+    for k in range(steps + 1):
         t_ns = k * dt_ns
-        t = t_out[k]
+        t = out.t[k]
         # --- sensing: UWB samples due by now feed the filters
         while next_uwb_ns <= t_ns:
             z, valid = uwb.sample(pos)
@@ -1158,122 +1331,28 @@ def simulate_setup(setup: SimSetup) -> SimResult:
                 valid = np.ones(n, dtype=bool)
             est = filt.update(z, next_uwb_ns, valid)
             next_uwb_ns += uwb_ns
-        # --- control on the estimates
-        for i in leaders.tolist():
-            u_ref[i] = setup.reference.velocity_xy(t, est[i, 0], est[i, 1])
+        # --- control on the estimates, then the truth: link geometry and distances
         cand, pairs, pdist = _candidate_pairs(pos, est, params.r_c_m)
-        # the law's look-ahead (ControlParams.predict_s): on x̂ = x + T_p·v̂
-        law_pos = est + params.predict_s * filt.vel_mps if params.predict_s > 0 else est
-        terms = control.swarm_command_detail(
-            law_pos,
-            edges,
-            off_w,
-            rad,
-            params,
-            u_ref_mps=u_ref,
-            attraction_edges=att_e,
-            attraction_gain=att_g,
-            pairs=cand,
-            check=False,
-        )
-        u, sp_lim, ac_lim = control.saturate_flags(terms.u_mps, u_prev, dt_s, sat_params)
-        if per_agent_cap:
-            nrm = np.sqrt(u[:, 0] * u[:, 0] + u[:, 1] * u[:, 1])
-            over = nrm > vmax
-            if np.any(over):
-                u[over] *= (vmax[over] / nrm[over])[:, None]
-                sp_lim = sp_lim | over
-        u_prev = u
-        # --- truth: link geometry and distances
-        diff = (pos[src][:, None, :] + off_w) - pos[dst][:, None, :]
-        d = np.sqrt(diff[..., 0] * diff[..., 0] + diff[..., 1] * diff[..., 1])
-        marg = d - rad
-        marg[:, 0] = -marg[:, 0]
-        r = pos[dst] - pos[src]
-        dist = np.sqrt(r[:, 0] * r[:, 0] + r[:, 1] * r[:, 1])
-        ins = (dist <= rho_s) & ((r[:, 0] * c + r[:, 1] * s) >= dist * cos_half)
-        ina = np.all(marg >= 0.0, axis=1)
-        md = _min_distance(pos, pdist, iu)
-
-        pos_out[k] = pos
-        vel_out[k] = vel
-        cmd_out[k] = u
-        est_out[k] = est
-        marg_out[k] = marg
-        ins_out[k] = ins
-        ina_out[k] = ina
-        en_out[k] = terms.energy
-        cl_out[k] = terms.clamped
-        md_out[k] = md
-
+        u, sp_lim, ac_lim, terms = law.command(t, est, filt.vel_mps, cand, dt_s)
+        marg, ins, ina, dist = geom.truth(pos)
+        out.pos[k] = pos
+        out.vel[k] = vel
+        out.cmd[k] = u
+        out.est[k] = est
+        out.marg[k] = marg
+        out.ins[k] = ins
+        out.ina[k] = ina
+        out.energy[k] = terms.energy
+        out.clamped[k] = terms.clamped
+        out.min_dist[k] = _min_distance(pos, pdist, iu)
         # --- events (rising edges only)
-        rise, _ = link_c.rising(~ina, k)
-        for e in rise.tolist():
-            q = int(np.argmin(marg[e]))
-            also = "" if ins[e] else "; also outside the true sector"
-            events.append(
-                SimEvent(
-                    float(t), "link_broken", ids[src[e]],
-                    f"{names[e]}: target left s̃ (q{q + 1} margin {marg[e, q]:.3f} m){also}",
-                )
-            )  # fmt: skip
-        rise, _ = sector_c.rising(~ins, k)
-        for e in rise.tolist():
-            events.append(
-                SimEvent(
-                    float(t), "sector_lost", ids[src[e]],
-                    f"{names[e]}: target outside the true sector (distance {dist[e]:.2f} m)",
-                )
-            )  # fmt: skip
-        rise, _ = clamp_c.rising(terms.clamped, k)
-        for e in rise.tolist():
-            events.append(SimEvent(float(t), "clamp", ids[src[e]], f"{names[e]}: barrier clamp"))
-        for name, coal, flag in (("speed", speed_c, sp_lim), ("accel", accel_c, ac_lim)):
-            rise, _ = coal.rising(flag, k)
-            for i in rise.tolist():
-                events.append(SimEvent(float(t), "saturation", ids[i], f"{name} limit"))
-        if pairs.shape[0] or coll_soft.active.size:
-            for key in coll_soft.rising(pairs, k):
-                a, b = divmod(key, n)
-                dd = float(np.hypot(*(pos[a] - pos[b])))
-                events.append(
-                    SimEvent(
-                        float(t), "collision_radius", ids[a], f"{ids[a]}-{ids[b]} at {dd:.2f} m"
-                    )
-                )
-            hard = pairs[pdist < rh] if pairs.shape[0] else pairs
-            for key in coll_hard.rising(hard, k):
-                a, b = divmod(key, n)
-                dd = float(np.hypot(*(pos[a] - pos[b])))
-                events.append(
-                    SimEvent(
-                        float(t), "collision", ids[a], f"{ids[a]}-{ids[b]} at {dd:.2f} m < r_h"
-                    )
-                )
-
+        events.links(k, t, marg, ins, ina, dist, terms.clamped)
+        events.agents(k, t, sp_lim, ac_lim, pairs, pdist, pos)
         # --- physics
         if k < steps:
             dist_w = wind.disturbance_mps(float(t), n)
             pos, vel = vehicles.step(pos, vel, u, dist_w, t_s=float(t), dt_s=dt_s)
-
-    return SimResult(
-        t_s=t_out,
-        pos_m=pos_out,
-        vel_mps=vel_out,
-        cmd_mps=cmd_out,
-        est_pos_m=est_out,
-        margins_m=marg_out,
-        inside_sector=ins_out,
-        inside_approx=ina_out,
-        energy=en_out,
-        clamped=cl_out,
-        min_distance_series_m=md_out,
-        events=events,
-        ids=tuple(ids),
-        edge_names=tuple(names),
-        name=setup.name,
-        seed=setup.seed,
-    )
+    return out.result(setup, events)
 
 
 def edge_table(result: SimResult) -> Sequence[tuple[str, bool, float]]:
