@@ -534,8 +534,65 @@ def parse_scenario(text: str, *, source: str = "<string>", force: bool = False) 
     except RecursionError:
         raise ConfigError(source, "", "malformed TOML: nested too deeply") from None
     root = _Table(source, "", raw)
+    head = _scenario_table(root.table("scenario"))
+    origin = _origin(root.table("origin"))
+    fovc = _fov(root.table("fov"))
+    coll = _collision(root.table("collision"))
+    limits = _limits(root.table("limits"))
+    ref = _reference(root.table("reference"))
+    vehicle = _vehicle(root.table("vehicle"))
+    noise = _noise(root.table("noise"))
+    wind = _wind(root.table("wind"))
+    flt = root.table("filter")
+    filter_tau_s = flt.number("tau_s", 0.2, _non_negative)
+    flt.finish()
+    safety = _safety(root.table("safety"))
+    agents, index = _agents(root, _sector_sets(root.table("sector_sets")))
+    edges, attractions = _graph(root.table("graph"), index)
+    root.finish()
+    _check_leaders(agents, edges, source)
 
-    sc = root.table("scenario")
+    scenario = Scenario(
+        name=head.name,
+        swarm=head.swarm,
+        agents=tuple(agents),
+        edges=tuple(edges),
+        fov=fovc,
+        collision=coll,
+        limits=limits,
+        reference=ref,
+        vehicle=vehicle,
+        noise=noise,
+        wind=wind,
+        filter_tau_s=filter_tau_s,
+        safety=safety,
+        origin=origin,
+        duration_s=head.duration_s,
+        control_rate_hz=head.control_rate_hz,
+        seed=head.seed,
+        altitude_m=head.altitude_m,
+        attraction=tuple(attractions),
+        source_text=text,
+        path=source,
+    )
+    if not force:
+        _check_graph(scenario, source)
+    return scenario
+
+
+@dataclass(frozen=True)
+class _Head:
+    """The ``[scenario]`` table."""
+
+    name: str
+    swarm: str
+    duration_s: float
+    seed: int
+    control_rate_hz: float
+    altitude_m: float
+
+
+def _scenario_table(sc: _Table) -> _Head:
     name = sc.string("name", _REQUIRED)
     swarm = sc.string("swarm", name)
     try:
@@ -549,16 +606,20 @@ def parse_scenario(text: str, *, source: str = "<string>", force: bool = False) 
     control_rate_hz = sc.number("control_rate_hz", 50.0, _within(0.1, 10_000))
     altitude_m = sc.number("altitude_m", 5.0, _positive)
     sc.finish()
+    return _Head(name, swarm, duration_s, seed, control_rate_hz, altitude_m)
 
-    og = root.table("origin")
+
+def _origin(og: _Table) -> Origin:
     origin = Origin(
         lat_deg=og.number("lat_deg", 0.0, _within(-90, 90)),
         lon_deg=og.number("lon_deg", 0.0, _within(-180, 180)),
         alt_m=og.number("alt_m", 0.0),
     )
     og.finish()
+    return origin
 
-    ft = root.table("fov")
+
+def _fov(ft: _Table) -> FovConfig:
     fovc = FovConfig(
         construction=ft.string("construction", "chord", ("chord", "lens")),
         kappa=ft.number("kappa", 1.0, lambda v: None if v >= 0.5 else "must be ≥ 0.5"),
@@ -568,8 +629,10 @@ def parse_scenario(text: str, *, source: str = "<string>", force: bool = False) 
                             lambda v: None if 0 <= v <= 5 else "must be in [0, 5] s"),
     )
     ft.finish()
+    return fovc
 
-    ct = root.table("collision")
+
+def _collision(ct: _Table) -> CollisionConfig:
     coll = CollisionConfig(
         enabled=ct.boolean("enabled", True),
         k_c=ct.number("k_c", 0.05, _non_negative),
@@ -579,16 +642,20 @@ def parse_scenario(text: str, *, source: str = "<string>", force: bool = False) 
     if coll.r_h_m >= coll.r_c_m:
         raise ct.err("r_h_m", f"must be smaller than r_c_m ({coll.r_c_m:g}), got {coll.r_h_m:g}")
     ct.finish()
+    return coll
 
-    lt = root.table("limits")
+
+def _limits(lt: _Table) -> LimitsConfig:
     limits = LimitsConfig(
         v_max_mps=lt.number("v_max_mps", 3.0, _positive),
         a_max_mps2=lt.number("a_max_mps2", 3.0, _positive),
         leader_v_max_mps=lt.optional_number("leader_v_max_mps", _positive),
     )
     lt.finish()
+    return limits
 
-    rt = root.table("reference")
+
+def _reference(rt: _Table) -> ReferenceConfig:
     kind = rt.string("kind", "cosine", ("cosine", "constant", "waypoints"))
     axis = rt.vector("axis", [0.0, 1.0])
     if not 1e-9 < math.hypot(*axis) < 1e150:
@@ -620,10 +687,10 @@ def parse_scenario(text: str, *, source: str = "<string>", force: bool = False) 
         speed_mps=rt.number("speed_mps", 1.0, _positive),
     )
     rt.finish()
+    return ref
 
-    vehicle = _vehicle(root.table("vehicle"))
 
-    nt = root.table("noise")
+def _noise(nt: _Table) -> NoiseConfig:
     noise = NoiseConfig(
         rate_hz=nt.number("rate_hz", 50.0, _positive),
         sigma_m=nt.number("sigma_m", 0.0, _non_negative),
@@ -632,8 +699,10 @@ def parse_scenario(text: str, *, source: str = "<string>", force: bool = False) 
         nlos_bias_m=nt.number("nlos_bias_m", 0.0, _non_negative),
     )
     nt.finish()
+    return noise
 
-    wt = root.table("wind")
+
+def _wind(wt: _Table) -> WindConfig:
     mean = wt.vector("mean_mps", [0.0, 0.0])
     wind = WindConfig(
         gust_max_mps=wt.number("gust_max_mps", 0.0, _non_negative),
@@ -647,28 +716,35 @@ def parse_scenario(text: str, *, source: str = "<string>", force: bool = False) 
     if mean_speed > wind.gust_max_mps:
         # the simulator clips the wind speed at gust_max_mps (and has no wind at all when
         # it is 0), while SITL would fly the mean: one wind for both needs peak >= mean
-        raise ConfigError(source, "wind.gust_max_mps",
-                          f"is the peak wind speed, mean included: must be >= |mean_mps| = "
-                          f"{mean_speed:g} m/s, got {wind.gust_max_mps:g}")
+        raise wt.err("gust_max_mps",
+                     f"is the peak wind speed, mean included: must be >= |mean_mps| = "
+                     f"{mean_speed:g} m/s, got {wind.gust_max_mps:g}")
+    return wind
 
-    flt = root.table("filter")
-    filter_tau_s = flt.number("tau_s", 0.2, _non_negative)
-    flt.finish()
 
-    st = root.table("safety")
+def _safety(st: _Table) -> SafetyConfig:
     safety = SafetyConfig(
         stale_s=st.number("stale_s", 0.5, _positive),
         yaw_tolerance_rad=math.radians(st.number("yaw_tolerance_deg", 10.0, _positive)),
         hold_with_watchers=st.boolean("hold_with_watchers", True),
     )
     st.finish()
+    return safety
 
-    sets_t = root.table("sector_sets")
+
+def _sector_sets(sets_t: _Table) -> dict[str, tuple[SectorConfig, ...]]:
     sector_sets: dict[str, tuple[SectorConfig, ...]] = {}
     for set_name in list(sets_t.data):
         sector_sets[set_name] = _sector_set(sets_t.table(set_name))
     sets_t.finish()
+    return sector_sets
 
+
+def _agents(
+    root: _Table, sector_sets: Mapping[str, tuple[SectorConfig, ...]]
+) -> tuple[list[AgentConfig], dict[str, int]]:
+    """The ``[[agents]]`` and each id's index."""
+    source = root.source
     agents_raw = root._get("agents", _REQUIRED)
     if not isinstance(agents_raw, list) or not agents_raw:
         raise ConfigError(source, "agents", "expected at least one [[agents]] table")
@@ -701,8 +777,13 @@ def parse_scenario(text: str, *, source: str = "<string>", force: bool = False) 
             )
         at.finish()
         agents.append(AgentConfig(aid, role, (start[0], start[1]), yaw, sectors))
+    return agents, seen
 
-    gt = root.table("graph")
+
+def _graph(
+    gt: _Table, seen: Mapping[str, int]
+) -> tuple[list[tuple[int, int]], list[Attraction]]:
+    """``[graph]``: the sensing edges and the attraction terms, as agent indices."""
     edges_raw = gt._get("edges", [])
     if not isinstance(edges_raw, list):
         raise gt.err("edges", f"expected a list of 'i>j' strings, got {edges_raw!r}")
@@ -726,7 +807,7 @@ def parse_scenario(text: str, *, source: str = "<string>", force: bool = False) 
     if not isinstance(attr_raw, list):
         raise gt.err("attraction", "expected a list of {from, to, k} tables")
     for k, a_raw in enumerate(attr_raw):
-        att = _Table(source, f"graph.attraction[{k}]", a_raw)
+        att = _Table(gt.source, f"graph.attraction[{k}]", a_raw)
         src = att.string("from", _REQUIRED)
         dst = att.string("to", _REQUIRED)
         for side, nm in ((src, "from"), (dst, "to")):
@@ -735,8 +816,13 @@ def parse_scenario(text: str, *, source: str = "<string>", force: bool = False) 
         attractions.append(Attraction(seen[src], seen[dst], att.number("k", _REQUIRED, _positive)))
         att.finish()
     gt.finish()
-    root.finish()
+    return edges, attractions
 
+
+def _check_leaders(
+    agents: Sequence[AgentConfig], edges: Sequence[tuple[int, int]], source: str
+) -> None:
+    """A leader follows its reference: it must not sense anyone."""
     for i, j in edges:
         if agents[i].role == "leader":
             raise ConfigError(
@@ -745,33 +831,6 @@ def parse_scenario(text: str, *, source: str = "<string>", force: bool = False) 
                 f"{agents[i].id}>{agents[j].id}: the leader {agents[i].id!r} follows its "
                 "reference and must not sense anyone",
             )
-
-    scenario = Scenario(
-        name=name,
-        swarm=swarm,
-        agents=tuple(agents),
-        edges=tuple(edges),
-        fov=fovc,
-        collision=coll,
-        limits=limits,
-        reference=ref,
-        vehicle=vehicle,
-        noise=noise,
-        wind=wind,
-        filter_tau_s=filter_tau_s,
-        safety=safety,
-        origin=origin,
-        duration_s=duration_s,
-        control_rate_hz=control_rate_hz,
-        seed=seed,
-        altitude_m=altitude_m,
-        attraction=tuple(attractions),
-        source_text=text,
-        path=source,
-    )
-    if not force:
-        _check_graph(scenario, source)
-    return scenario
 
 
 def _check_graph(scenario: Scenario, source: str) -> None:
