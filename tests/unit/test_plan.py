@@ -9,7 +9,6 @@ import math
 import numpy as np
 import pytest
 
-from agents import daemon
 from swarm import control, plan, sim
 from swarm.config import Attraction, load_scenario, parse_scenario
 
@@ -72,17 +71,8 @@ def test_plans_for_is_plan_for_of_every_agent(paper):
     assert plan.plan_for(att, "uav1").attraction_ids == ("uav2", "uav3")
 
 
-def test_the_daemon_and_the_simulator_use_the_plan(paper):
-    """build_controller / core_config are the plan's, and the simulator's per-edge arrays
-    are its out-edges' (one derivation)."""
-    for agent in paper.ids:
-        p = plan.plan_for(paper, agent)
-        cfg = daemon.core_config(paper, agent)
-        assert (cfg.out_targets, cfg.sectors, cfg.collision_ids, cfg.watchers) == (
-            p.out_targets, p.sectors, p.collision_ids, p.watchers)
-        ctl = daemon.build_controller(paper, agent)
-        assert [e.target for e in ctl.out_edges] == list(p.out_targets)
-        assert ctl.reference == p.reference
+def test_the_simulator_uses_the_plan(paper):
+    """The simulator's per-edge arrays are the plans' out-edges (one derivation)."""
     setup = sim.setup_from_scenario(paper)
     for p in plan.plans_for(paper):
         for k, e in zip(p.edge_indices, p.out_edges, strict=True):
@@ -118,10 +108,9 @@ def test_edge_outside_every_sector_is_an_error_naming_it_everywhere():
         plan.plan_for(sc, "uav1")
     assert "uav2 starts inside none of uav1's sectors" in str(ei.value)
     assert isinstance(ei.value, ValueError)
-    # no fallback anywhere: the simulator and the daemon refuse it the same way
+    # no fallback: the simulator refuses it the same way (and so does the agent, below)
     for call in (lambda: sim.setup_from_scenario(sc), lambda: plan.plans_for(sc),
-                 lambda: daemon.build_controller(sc, "uav3"),
-                 lambda: daemon.core_config(sc, "uav3")):
+                 lambda: plan.plan_for(sc, "uav3")):
         with pytest.raises(plan.PlanError, match=r"uav1>uav2"):
             call()
 
@@ -130,8 +119,6 @@ def test_unknown_reference_kind_is_an_error_naming_it(paper):
     bad = paper.with_changes(reference=dataclasses.replace(paper.reference, kind="spiral"))
     with pytest.raises(plan.PlanError, match="'spiral'"):
         plan.plan_for(bad, "uav4")  # the leader
-    with pytest.raises(plan.PlanError, match="'spiral'"):
-        daemon.build_controller(bad, "uav4")
     with pytest.raises(plan.PlanError, match="'spiral'"):
         sim.simulate(bad, duration_s=0.1)
     assert plan.plan_for(bad, "uav1").reference is None  # a follower needs none
@@ -149,5 +136,29 @@ def test_gate_sizing(paper):
     fast = spec.sizing(paper.safety.stale_s / 4)
     assert fast.enter_m == pytest.approx(
         paper.collision.r_c_m + 2.0 * spec.speed_mps * 4 * (age / 4 + 0.1) + 1.0)
+
+
+def test_the_agent_builds_from_the_plan(paper):
+    """The agent daemon's construction functions are the plan's, errors included."""
+    from agents import daemon
+
+    for agent in paper.ids:
+        p = plan.plan_for(paper, agent)
+        cfg = daemon.core_config(paper, agent)
+        assert (cfg.out_targets, cfg.sectors, cfg.collision_ids, cfg.watchers,
+                cfg.attraction_ids) == (p.out_targets, p.sectors, p.collision_ids, p.watchers,
+                                        p.attraction_ids)
+        assert daemon.watchers_of(paper, agent) == plan.watchers_of(paper, agent)
+        ctl = daemon.build_controller(paper, agent)
+        assert [e.target for e in ctl.out_edges] == list(p.out_targets)
+        assert ctl.reference == p.reference and ctl.attraction == dict(p.attraction)
+    size = plan.gate_spec(paper).sizing(paper.safety.stale_s)
     gate = daemon.gate_for(paper, ["uav1"], paper.safety.stale_s)
     assert (gate.enter_m, gate.leave_m, gate.max_age_ns) == tuple(size)
+    for call in (lambda: daemon.build_controller(_forced_outside(), "uav3"),
+                 lambda: daemon.core_config(_forced_outside(), "uav3")):
+        with pytest.raises(plan.PlanError, match=r"uav1>uav2"):
+            call()
+    bad = paper.with_changes(reference=dataclasses.replace(paper.reference, kind="spiral"))
+    with pytest.raises(plan.PlanError, match="'spiral'"):
+        daemon.build_controller(bad, "uav4")
