@@ -5,10 +5,11 @@ The same floating-point expressions as the vectorised reference in
 test checks it on random configurations). On arrays of 4 points plain floats are several
 times faster than numpy: this runs in the agent's uwb -> cmd path.
 
-Each edge's four virtual points come as *points*: ``(ox, oy, r2, eps, inside)`` per q,
-with (ox, oy) the world offset R(θ)o_q (m), r2 = ρ_q², eps = eps_frac·ρ_q² (m²) and
-``inside`` True for q = 1 (keep j inside its disk, s ≤ −ε) and False for q = 2..4
-(keep j outside theirs, s ≥ ε); :func:`edge_points_xy` builds them.
+Each edge's four virtual points come as *points* ``(ox, oy, r2, eps)``, q = 1..4 in
+order: (ox, oy) the world offset R(θ)o_q (m), r2 = ρ_q² and eps = eps_frac·ρ_q² (m²).
+The first point keeps j inside its disk (s ≤ −ε), the other three keep j outside theirs
+(s ≥ ε). :func:`edge_points_xy` builds them (the controller once per yaw, so the step
+does no more arithmetic than the law needs).
 
 Pure: numpy and the standard library only.
 """
@@ -16,6 +17,7 @@ Pure: numpy and the standard library only.
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Sequence
 
 import numpy as np
@@ -32,8 +34,8 @@ __all__ = [
     "saturate_xy",
 ]
 
-#: One virtual point of an edge: (ox, oy, ρ², ε, inside); see the module docstring.
-Point = tuple[float, float, float, float, bool]
+#: One virtual point of an edge: (ox, oy, ρ², ε); see the module docstring.
+Point = tuple[float, float, float, float]
 
 
 def edge_points_xy(wo: Sequence[float], rad: Sequence[float], eps_frac: float) -> list[Point]:
@@ -42,7 +44,7 @@ def edge_points_xy(wo: Sequence[float], rad: Sequence[float], eps_frac: float) -
     out = []
     for q in range(4):
         r2 = rad[q] * rad[q]
-        out.append((wo[2 * q], wo[2 * q + 1], r2, eps_frac * r2, q == 0))
+        out.append((wo[2 * q], wo[2 * q + 1], r2, eps_frac * r2))
     return out
 
 
@@ -57,13 +59,15 @@ def edge_terms_xy(
     """
     gx = gy = energy = 0.0
     clamped = False
+    inside = True  # q = 1
     d2s = []
-    for ox, oy, r2, eps, inside in points:
+    for ox, oy, r2, eps in points:
         dx = (px + ox) - tx
         dy = (py + oy) - ty
         d2 = dx * dx + dy * dy
         s = d2 - r2
         if inside:
+            inside = False
             if s > -eps:
                 s = -eps
                 clamped = True
@@ -171,16 +175,19 @@ def agent_command(  # noqa: PLR0917 - positional order fixed by API.md
     p = checked_array("pos_m", pos_m, (2,))
     nb = checked_array("nbr_pos_m", nbr_pos_m, (None, 2))
     k = nb.shape[0]
-    off = checked_array("offsets_world_m", offsets_world_m, (k, 4, 2)).reshape(k, 8).tolist()
-    rad = checked_array("radii_m", radii_m, (k, 4)).tolist()
+    off = iter(checked_array("offsets_world_m", offsets_world_m, (k, 4, 2)).reshape(8 * k).tolist())
+    rad = checked_array("radii_m", radii_m, (k, 4)).reshape(4 * k).tolist()
+    # every edge's points at once, without per-point Python bytecode (r2 = ρ·ρ, ε = f·r2)
+    r2 = list(map(operator.mul, rad, rad))
+    eps = list(map(float(params.eps_frac).__mul__, r2))
+    points = list(zip(off, off, r2, eps, strict=False))
     oth = checked_array("others_pos_m", others_pos_m, (None, 2)).tolist()
     px, py = float(p[0]), float(p[1])
     ux = 0.0
     uy = 0.0
     kf = params.k_fov
     for e, (tx, ty) in enumerate(nb.tolist()):
-        points = edge_points_xy(off[e], rad[e], params.eps_frac)
-        gx, gy, _, _, _ = edge_terms_xy(px, py, tx, ty, points)
+        gx, gy, _, _, _ = edge_terms_xy(px, py, tx, ty, points[4 * e : 4 * e + 4])
         ux = ux + kf * gx
         uy = uy + kf * gy
     if params.collision and oth:
