@@ -389,3 +389,16 @@ def test_iou_monte_carlo_of_lens_and_validation() -> None:
     assert 0.3 < iou < 1.0
     with pytest.raises(ValueError, match="n must be"):
         fov.iou_monte_carlo(vp, 0, np.random.default_rng(0))
+
+
+def test_in_sector_xy_is_in_sector_per_point() -> None:
+    """The scalar membership (the agent's per-step path) answers as the vectorised one."""
+    rng = np.random.default_rng(5)
+    pts = rng.uniform(-10.0, 10.0, (2000, 2))
+    for beta, rho, theta in ((math.pi / 2, 8.0, 0.3), (math.radians(40), 5.0, -2.0),
+                             (math.pi, 6.0, 3.0)):
+        want = fov.in_sector(pts, (0.5, -0.5), theta, beta, rho)
+        got = [fov.in_sector_xy(x - 0.5, y + 0.5, math.cos(theta), math.sin(theta),
+                                math.cos(beta / 2.0), rho) for x, y in pts.tolist()]
+        assert got == want.tolist()
+        assert 0 < sum(got) < len(got)
