@@ -201,7 +201,6 @@ class AgentController:
     def _rotate_offsets(self, yaw: float) -> None:
         """The edges' points at R(yaw + mount) o_q, cached until the yaw changes."""
         out = []
-        eps_frac = self.params.eps_frac
         for _tgt, off, rad, mount, _ch, _rho in self._edge_const:
             th = yaw + mount
             c = math.cos(th)
@@ -212,7 +211,7 @@ class AgentController:
                 c * off[4] - s * off[5], s * off[4] + c * off[5],
                 c * off[6] - s * off[7], s * off[6] + c * off[7],
             ]  # fmt: skip
-            out.append((edge_points_xy(wo, rad, eps_frac), c, s))
+            out.append((edge_points_xy(wo, rad), c, s))
         self._wo = out
         self._wo_yaw = yaw
 
@@ -239,7 +238,8 @@ class AgentController:
             if tpos is None:
                 out.append(None)
                 continue
-            *_, d2s = edge_terms_xy(px, py, float(tpos[0]), float(tpos[1]), points)
+            *_, d2s = edge_terms_xy(px, py, float(tpos[0]), float(tpos[1]), points,
+                                    self.params.eps_frac)
             out.append(tuple(margins_xy(d2s, rad)))
         return out
 
@@ -389,6 +389,7 @@ class AgentController:
         ux = 0.0
         uy = 0.0
         kf = self.params.k_fov
+        eps_frac = self.params.eps_frac
         rc2 = self.params.r_c_m * self.params.r_c_m
         predicted = ahead is not nbrs
         in_sector = fov.in_sector_xy
@@ -400,10 +401,10 @@ class AgentController:
                 missing.append(tgt)
                 continue
             tx, ty = tpos
-            gx, gy, en, cl, d2s = edge_terms_xy(px, py, tx, ty, points)
+            gx, gy, en, cl, d2s = edge_terms_xy(px, py, tx, ty, points, eps_frac)
             if predicted:
                 ax, ay = ahead[tgt]
-                gx, gy, _en, cl, _d2s = edge_terms_xy(qx, qy, ax, ay, points)
+                gx, gy, _en, cl, _d2s = edge_terms_xy(qx, qy, ax, ay, points, eps_frac)
             ux = ux + kf * gx
             uy = uy + kf * gy
             energy[e] = en

@@ -5,11 +5,11 @@ The same floating-point expressions as the vectorised reference in
 test checks it on random configurations). On arrays of 4 points plain floats are several
 times faster than numpy: this runs in the agent's uwb -> cmd path.
 
-Each edge's four virtual points come as *points* ``(ox, oy, r2, eps)``, q = 1..4 in
-order: (ox, oy) the world offset R(θ)o_q (m), r2 = ρ_q² and eps = eps_frac·ρ_q² (m²).
+Each edge's four virtual points come as *points* ``(ox, oy, rho)``, q = 1..4 in order:
+(ox, oy) the world offset R(θ)o_q (m) and rho = ρ_q (m); the clamp is ε = eps_frac·ρ_q².
 The first point keeps j inside its disk (s ≤ −ε), the other three keep j outside theirs
-(s ≥ ε). :func:`edge_points_xy` builds them (the controller once per yaw, so the step
-does no more arithmetic than the law needs).
+(s ≥ ε). :func:`edge_points_xy` builds them (the controller once per yaw);
+:func:`agent_command` builds every edge's in one pass.
 
 Pure: numpy and the standard library only.
 """
@@ -17,8 +17,7 @@ Pure: numpy and the standard library only.
 from __future__ import annotations
 
 import math
-import operator
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 
 import numpy as np
 
@@ -34,22 +33,19 @@ __all__ = [
     "saturate_xy",
 ]
 
-#: One virtual point of an edge: (ox, oy, ρ², ε); see the module docstring.
-Point = tuple[float, float, float, float]
+#: One virtual point of an edge: (ox, oy, ρ); see the module docstring.
+Point = tuple[float, float, float]
 
 
-def edge_points_xy(wo: Sequence[float], rad: Sequence[float], eps_frac: float) -> list[Point]:
+def edge_points_xy(wo: Sequence[float], rad: Sequence[float]) -> list[Point]:
     """The four points of one edge from its world offsets ``wo`` (8,) flattened (m) and
-    radii ``rad`` (4,) (m), for the clamp fraction ``eps_frac``."""
-    out = []
-    for q in range(4):
-        r2 = rad[q] * rad[q]
-        out.append((wo[2 * q], wo[2 * q + 1], r2, eps_frac * r2))
-    return out
+    radii ``rad`` (4,) (m)."""
+    it = iter(wo)
+    return list(zip(it, it, rad, strict=False))
 
 
-def edge_terms_xy(
-    px: float, py: float, tx: float, ty: float, points: Sequence[Point]
+def edge_terms_xy(  # noqa: PLR0917 - the fast path
+    px: float, py: float, tx: float, ty: float, points: Iterable[Point], eps_frac: float
 ) -> tuple[float, float, float, bool, list[float]]:
     """One edge i→j: (Σ_q coef·diff_x, Σ_q coef·diff_y, energy Σ_q V^q, clamped, d²[4]).
 
@@ -61,11 +57,13 @@ def edge_terms_xy(
     clamped = False
     inside = True  # q = 1
     d2s = []
-    for ox, oy, r2, eps in points:
+    for ox, oy, rho in points:
         dx = (px + ox) - tx
         dy = (py + oy) - ty
         d2 = dx * dx + dy * dy
+        r2 = rho * rho
         s = d2 - r2
+        eps = eps_frac * r2
         if inside:
             inside = False
             if s > -eps:
@@ -177,17 +175,15 @@ def agent_command(  # noqa: PLR0917 - positional order fixed by API.md
     k = nb.shape[0]
     off = iter(checked_array("offsets_world_m", offsets_world_m, (k, 4, 2)).reshape(8 * k).tolist())
     rad = checked_array("radii_m", radii_m, (k, 4)).reshape(4 * k).tolist()
-    # every edge's points at once, without per-point Python bytecode (r2 = ρ·ρ, ε = f·r2)
-    r2 = list(map(operator.mul, rad, rad))
-    eps = list(map(float(params.eps_frac).__mul__, r2))
-    points = list(zip(off, off, r2, eps, strict=False))
+    points = list(zip(off, off, rad, strict=False))  # every edge's, in one C-level pass
     oth = checked_array("others_pos_m", others_pos_m, (None, 2)).tolist()
     px, py = float(p[0]), float(p[1])
+    eps_frac = params.eps_frac
     ux = 0.0
     uy = 0.0
     kf = params.k_fov
     for e, (tx, ty) in enumerate(nb.tolist()):
-        gx, gy, _, _, _ = edge_terms_xy(px, py, tx, ty, points[4 * e : 4 * e + 4])
+        gx, gy, _, _, _ = edge_terms_xy(px, py, tx, ty, points[4 * e : 4 * e + 4], eps_frac)
         ux = ux + kf * gx
         uy = uy + kf * gy
     if params.collision and oth:
