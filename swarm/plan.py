@@ -13,8 +13,10 @@ naming what is wrong, never a fallback:
 
 - an edge whose target starts in no s̃ of the sensing agent's sectors (possible only in
   a scenario loaded with ``force``): the error names the edge (``uav1>uav2``, its index
-  in ``graph.edges``) and the smallest margin of the best sector; the simulator used to
-  take the sector with the nearest axis there, the daemon raised;
+  in ``graph.edges``) and the smallest margin of the best sector. Only the batch
+  simulator's what-if (``swarm simulate --force``, a bad start on purpose) asks
+  :func:`plans_for` for the sector with the nearest axis instead (``allow_bad_start``;
+  the link is then reported broken from t = 0); an agent never gets one;
 - a reference kind other than cosine, constant and waypoints (possible only in a
   scenario built by hand, the parser refuses it): the error names the kind; the daemon
   used to take any unknown kind as waypoints, the simulator raised.
@@ -29,6 +31,8 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, NamedTuple
+
+import numpy as np
 
 from swarm import control, fov
 from swarm.errors import SwarmError
@@ -195,9 +199,19 @@ def gate_spec(scenario: Scenario) -> GateSpec:
     return GateSpec(v_mps, scenario.collision.r_c_m, scenario.safety.stale_s)
 
 
-def _assigned_sectors(scenario: Scenario, geoms: Sequence[Sequence[fov.SectorGeom]]) -> list[int]:
+def _assigned_sectors(
+    scenario: Scenario, geoms: Sequence[Sequence[fov.SectorGeom]], allow_bad_start: bool = False
+) -> list[int]:
     """The sector index per scenario edge at t₀; PlanError naming an edge whose target
-    starts in no s̃ of the sensing agent's sectors."""
+    starts in no s̃ of the sensing agent's sectors (``allow_bad_start``: the sector with
+    the nearest axis for it)."""
+    if allow_bad_start:
+        table = fov.sector_table(
+            scenario.start_positions_m(), scenario.yaws_rad(), geoms, scenario.edges_array()
+        )
+        k = table.choice()
+        nearest = np.argmin(np.where(table.present, table.axis_error_rad, np.inf), axis=1)
+        return [int(v) for v in np.where(k < 0, nearest, k)]
     try:
         k = fov.assign_sectors(
             scenario.start_positions_m(), scenario.yaws_rad(), geoms, scenario.edges_array()
@@ -211,10 +225,14 @@ def _assigned_sectors(scenario: Scenario, geoms: Sequence[Sequence[fov.SectorGeo
     return [int(v) for v in k]
 
 
-def plans_for(scenario: Scenario) -> tuple[AgentPlan, ...]:
-    """Every agent's plan, in ``scenario.agents`` order (one sector assignment)."""
+def plans_for(scenario: Scenario, *, allow_bad_start: bool = False) -> tuple[AgentPlan, ...]:
+    """Every agent's plan, in ``scenario.agents`` order (one sector assignment).
+
+    ``allow_bad_start`` (the batch simulator's ``--force`` what-if only): an edge whose
+    target starts in no s̃ gets the sector with the nearest axis instead of a PlanError.
+    """
     geoms = scenario.sector_geoms()
-    sectors = _assigned_sectors(scenario, geoms)
+    sectors = _assigned_sectors(scenario, geoms, allow_bad_start)
     return tuple(_plan(scenario, i, geoms, sectors) for i in range(scenario.n))
 
 

@@ -709,13 +709,15 @@ def setup_from_scenario(
     duration_s: float | None = None,
     seed: int | None = None,
     leader_v_max_mps: float | None = None,
+    allow_bad_start: bool = False,
 ) -> SimSetup:
     """Arrays for :func:`simulate_setup` from a scenario, per edge from the agents'
-    plans (:func:`swarm.plan.plans_for`: the sector assigned at t₀, MATH.md §2; an edge
-    whose target starts in no s̃, possible in a scenario loaded with ``force``, is a
-    :class:`swarm.plan.PlanError` naming it). ``leader_v_max_mps`` caps the leaders'
-    speed (default: the scenario's ``limits.leader_v_max_mps`` if it has one, else
-    ``limits.v_max_mps``).
+    plans (:func:`swarm.plan.plans_for`: the sector assigned at t₀, MATH.md §2). An edge
+    whose target starts in no s̃ (possible in a scenario loaded with ``force``) is a
+    :class:`swarm.plan.PlanError` naming it, unless ``allow_bad_start`` (``swarm simulate
+    --force``) asks for the sector with the nearest axis (reported broken at t = 0).
+    ``leader_v_max_mps`` caps the leaders' speed (default: the scenario's
+    ``limits.leader_v_max_mps`` if it has one, else ``limits.v_max_mps``).
     """
     n = scenario.n
     edges = scenario.edges_array()
@@ -725,7 +727,7 @@ def setup_from_scenario(
     mount = np.zeros(E)
     beta = np.zeros(E)
     rho = np.zeros(E)
-    for p in plan.plans_for(scenario):
+    for p in plan.plans_for(scenario, allow_bad_start=allow_bad_start):
         for e, out in zip(p.edge_indices, p.out_edges, strict=True):
             off[e] = out.offsets_sector_m
             rad[e] = out.radii_m
@@ -1046,11 +1048,13 @@ def simulate(
     duration_s: float | None = None,
     seed: int | None = None,
     leader_v_max_mps: float | None = None,
+    allow_bad_start: bool = False,
 ) -> SimResult:
     """Simulate a scenario (see :func:`setup_from_scenario`)."""
     return simulate_setup(
         setup_from_scenario(
-            scenario, duration_s=duration_s, seed=seed, leader_v_max_mps=leader_v_max_mps
+            scenario, duration_s=duration_s, seed=seed, leader_v_max_mps=leader_v_max_mps,
+            allow_bad_start=allow_bad_start,
         )
     )
 

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from swarm.config import AgentConfig, ConfigError, Scenario, dump_scenario, load_scenario
+from swarm.plan import PlanError
 
 
 def parse_edges(text: str, n: int | None = None) -> list[tuple[int, int]]:
@@ -180,7 +181,11 @@ def simulate_main(argv: Sequence[str] | None = None) -> int:
                 leader_v_max_mps=max(scenario.limits.v_max_mps, a.v_leader),
             ),
         )
-    result = sim.simulate(scenario, duration_s=a.duration, seed=a.seed)
+    try:
+        result = sim.simulate(scenario, duration_s=a.duration, seed=a.seed,
+                              allow_bad_start=a.force)
+    except PlanError as exc:
+        return _error("swarm simulate", exc)
     verdict = _sim_verdict(result, scenario)
     if a.out is not None:
         from logs.recorder import write_simulation

@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from swarm import control, plan, sim
+from swarm import control, fov, plan, sim
 from swarm.config import Attraction, load_scenario, parse_scenario
 
 
@@ -113,6 +113,29 @@ def test_edge_outside_every_sector_is_an_error_naming_it_everywhere():
                  lambda: plan.plan_for(sc, "uav3")):
         with pytest.raises(plan.PlanError, match=r"uav1>uav2"):
             call()
+
+
+def test_simulate_force_asks_for_the_nearest_sector(tmp_path, capsys):
+    """Only the batch simulator's what-if (`swarm simulate --force`) takes the sector with
+    the nearest axis for a bad start, and then reports the link broken from t = 0."""
+    import json
+
+    from swarm.tools import simulate_main
+
+    sc = _forced_outside()
+    plans = plan.plans_for(sc, allow_bad_start=True)
+    table = fov.sector_table(sc.start_positions_m(), sc.yaws_rad(), sc.sector_geoms(),
+                             sc.edges_array())
+    nearest = int(np.argmin(np.where(table.present[0], table.axis_error_rad[0], np.inf)))
+    assert table.choice()[0] == -1 and plans[0].sectors == (nearest,)
+    assert plans[1].sectors == tuple(plan.plans_for(load_scenario("paper"))[1].sectors)
+    path = tmp_path / "bad.toml"
+    path.write_text(sc.source_text, encoding="utf-8")
+    assert simulate_main([str(path), "--duration", "1"]) == 2  # refused without --force
+    capsys.readouterr()
+    assert simulate_main([str(path), "--force", "--duration", "1", "--json"]) == 1
+    verdict = json.loads(capsys.readouterr().out)
+    assert verdict["links"]["uav1>uav2"]["held"] is False
 
 
 def test_unknown_reference_kind_is_an_error_naming_it(paper):
