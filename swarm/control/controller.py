@@ -21,7 +21,7 @@ import numpy as np
 
 from swarm import fov
 from swarm.control.kernel import (
-    Point,
+    Points,
     collision_xy,
     edge_points_xy,
     edge_terms_xy,
@@ -195,7 +195,7 @@ class AgentController:
         ]
         self._wo_yaw = math.nan
         # per edge at the cached yaw: (its four points, cos θ, sin θ)
-        self._wo: list[tuple[list[Point], float, float]] = []
+        self._wo: list[tuple[Points, float, float]] = []
         self.reset()
 
     def _rotate_offsets(self, yaw: float) -> None:

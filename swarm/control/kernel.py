@@ -5,11 +5,12 @@ The same floating-point expressions as the vectorised reference in
 test checks it on random configurations). On arrays of 4 points plain floats are several
 times faster than numpy: this runs in the agent's uwb -> cmd path.
 
-Each edge's four virtual points come as *points* ``(ox, oy, rho)``, q = 1..4 in order:
-(ox, oy) the world offset R(θ)o_q (m) and rho = ρ_q (m); the clamp is ε = eps_frac·ρ_q².
-The first point keeps j inside its disk (s ≤ −ε), the other three keep j outside theirs
-(s ≥ ε). :func:`edge_points_xy` builds them (the controller once per yaw);
-:func:`agent_command` builds every edge's in one pass.
+Each edge's four virtual points come as one flat list *points* (12,) of
+``(ox, oy, rho)`` triples, q = 1..4 in order: (ox, oy) the world offset R(θ)o_q (m) and
+rho = ρ_q (m); the clamp is ε = eps_frac·ρ_q². The first point keeps j inside its disk
+(s ≤ −ε), the other three keep j outside theirs (s ≥ ε). :func:`edge_points_xy` builds
+them (the controller once per yaw, :func:`agent_command` per call). Flat, not four
+tuples: building the tuples cost ~0.5 us per edge, more than the loop over the points.
 
 Pure: numpy and the standard library only.
 """
@@ -17,14 +18,14 @@ Pure: numpy and the standard library only.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
 from swarm.control.params import MAX_LIMITER_DT_S, ControlParams, checked_array
 
 __all__ = [
-    "Point",
+    "Points",
     "agent_command",
     "collision_xy",
     "edge_points_xy",
@@ -33,19 +34,21 @@ __all__ = [
     "saturate_xy",
 ]
 
-#: One virtual point of an edge: (ox, oy, ρ); see the module docstring.
-Point = tuple[float, float, float]
+#: The four virtual points of an edge, flat: (ox, oy, ρ) × 4; see the module docstring.
+Points = list[float]
+
+_OUTER = (3, 6, 9)  # where the points q = 2..4 start in a flat Points
 
 
-def edge_points_xy(wo: Sequence[float], rad: Sequence[float]) -> list[Point]:
+def edge_points_xy(wo: Sequence[float], rad: Sequence[float]) -> Points:
     """The four points of one edge from its world offsets ``wo`` (8,) flattened (m) and
     radii ``rad`` (4,) (m)."""
-    it = iter(wo)
-    return list(zip(it, it, rad, strict=False))
+    return [wo[0], wo[1], rad[0], wo[2], wo[3], rad[1],
+            wo[4], wo[5], rad[2], wo[6], wo[7], rad[3]]
 
 
 def edge_terms_xy(  # noqa: PLR0917 - the fast path
-    px: float, py: float, tx: float, ty: float, points: Iterable[Point], eps_frac: float
+    px: float, py: float, tx: float, ty: float, points: Sequence[float], eps_frac: float
 ) -> tuple[float, float, float, bool, list[float]]:
     """One edge i→j: (Σ_q coef·diff_x, Σ_q coef·diff_y, energy Σ_q V^q, clamped, d²[4]).
 
@@ -53,23 +56,31 @@ def edge_terms_xy(  # noqa: PLR0917 - the fast path
     s, so ∇V = −(gx, gy) (see :func:`swarm.control.law.fov_gradient`); d² (m²) the squared
     distances ‖x_i^q − x_j‖² (for the margins).
     """
-    gx = gy = energy = 0.0
-    clamped = False
-    inside = True  # q = 1
-    d2s = []
-    for ox, oy, rho in points:
-        dx = (px + ox) - tx
-        dy = (py + oy) - ty
+    rho = points[2]  # q = 1 keeps j inside: s ≤ −ε
+    dx = (px + points[0]) - tx
+    dy = (py + points[1]) - ty
+    d2 = dx * dx + dy * dy
+    r2 = rho * rho
+    s = d2 - r2
+    eps = eps_frac * r2
+    clamped = s > -eps
+    if clamped:
+        s = -eps
+    ss = s * s
+    c = 4.0 / (ss * s)
+    gx = c * dx
+    gy = c * dy
+    energy = 1.0 / ss
+    d2s = [d2]
+    for q in _OUTER:  # q = 2..4 keep j outside: s ≥ ε
+        rho = points[q + 2]
+        dx = (px + points[q]) - tx
+        dy = (py + points[q + 1]) - ty
         d2 = dx * dx + dy * dy
         r2 = rho * rho
         s = d2 - r2
         eps = eps_frac * r2
-        if inside:
-            inside = False
-            if s > -eps:
-                s = -eps
-                clamped = True
-        elif s < eps:
+        if s < eps:
             s = eps
             clamped = True
         ss = s * s
@@ -173,9 +184,8 @@ def agent_command(  # noqa: PLR0917 - positional order fixed by API.md
     p = checked_array("pos_m", pos_m, (2,))
     nb = checked_array("nbr_pos_m", nbr_pos_m, (None, 2))
     k = nb.shape[0]
-    off = iter(checked_array("offsets_world_m", offsets_world_m, (k, 4, 2)).reshape(8 * k).tolist())
-    rad = checked_array("radii_m", radii_m, (k, 4)).reshape(4 * k).tolist()
-    points = list(zip(off, off, rad, strict=False))  # every edge's, in one C-level pass
+    off = checked_array("offsets_world_m", offsets_world_m, (k, 4, 2)).reshape(k, 8).tolist()
+    rad = checked_array("radii_m", radii_m, (k, 4)).tolist()
     oth = checked_array("others_pos_m", others_pos_m, (None, 2)).tolist()
     px, py = float(p[0]), float(p[1])
     eps_frac = params.eps_frac
@@ -183,7 +193,8 @@ def agent_command(  # noqa: PLR0917 - positional order fixed by API.md
     uy = 0.0
     kf = params.k_fov
     for e, (tx, ty) in enumerate(nb.tolist()):
-        gx, gy, _, _, _ = edge_terms_xy(px, py, tx, ty, points[4 * e : 4 * e + 4], eps_frac)
+        points = edge_points_xy(off[e], rad[e])
+        gx, gy, _, _, _ = edge_terms_xy(px, py, tx, ty, points, eps_frac)
         ux = ux + kf * gx
         uy = uy + kf * gy
     if params.collision and oth:
