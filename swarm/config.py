@@ -34,7 +34,9 @@ from swarm.sim import (
     ARDUCOPTER_KEYS,
     ARDUCOPTER_MAX_LAG_POS_P,
     ARDUCOPTER_RANGES,
+    PX4_SIH_KEYS,
     ArduCopterParams,
+    Px4SihProfile,
 )
 
 __all__ = [
@@ -147,6 +149,7 @@ class ReferenceConfig:
 VEHICLE_MODEL_KEYS: dict[str, tuple[str, ...]] = {
     "first-order": ("tau_s", "a_max_mps2"),
     "arducopter": ARDUCOPTER_KEYS,
+    "px4-sih": PX4_SIH_KEYS,
 }
 
 
@@ -161,7 +164,9 @@ class VehicleConfig:
     lag ``lag_s``. ``model = "first-order"``: the older model, a first-order response τ
     (``tau_s``) with an acceleration limit (``a_max_mps2``); a table with only those keys
     (scenarios written before the ArduCopter model) is first-order. The ArduCopter terms'
-    ranges are ``swarm.sim.ARDUCOPTER_RANGES``.
+    ranges are ``swarm.sim.ARDUCOPTER_RANGES``. ``model = "px4-sih"``: PX4's OFFBOARD
+    velocity loop on SIH (``swarm.sim.Px4SihProfile``): dead time ``delay_s`` (0.2 s when
+    not given), then first order ``tau_s`` with ``a_max_mps2``.
     """
 
     model: str = "arducopter"
@@ -506,13 +511,15 @@ def _vehicle(vt: _Table) -> VehicleConfig:
                 raise vt.err(k, f"is a key of model {other!r}, not of model {model!r} "
                                 f"(its keys: {', '.join(VEHICLE_MODEL_KEYS[model])})")
     values: dict[str, float] = {}
+    # the model's own defaults (the dead time differs: ArduCopter's 0.05 s, PX4's 0.2 s)
+    model_default: Any = Px4SihProfile() if model == "px4-sih" else default
     for k in VEHICLE_MODEL_KEYS[model]:
-        if model == "arducopter":
-            lo, hi = ARDUCOPTER_RANGES[k]
+        if model == "arducopter" or k == "delay_s":
+            lo, hi = ARDUCOPTER_RANGES["delay_s" if model != "arducopter" else k]
             check = _within(lo, hi)
         else:
             check = _positive
-        values[k] = vt.number(k, getattr(default, k), check)
+        values[k] = vt.number(k, getattr(model_default, k), check)
     if model == "arducopter" and values["lag_s"] * values["pos_p"] > ARDUCOPTER_MAX_LAG_POS_P:
         raise vt.err("lag_s", f"lag_s × pos_p must be ≤ {ARDUCOPTER_MAX_LAG_POS_P:g} (the "
                               "tracking loop is unstable from 1), got "

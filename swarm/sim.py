@@ -5,8 +5,10 @@ Models (shared with ``bridges/vehicle.py``):
 - :func:`vehicle_model` — each vehicle's own velocity loop, as the scenario's
   ``[vehicle]`` names it: :class:`ArduCopterVehicle` (ArduCopter's GUIDED response to
   velocity setpoints: dead time, its jerk-limited kinematic shaping, a tracking lag;
-  identified on SITL) or :class:`FirstOrderVehicle` (:func:`vehicle_step`: a first-order
-  response, time constant τ, acceleration-limited). Both take the residual wind.
+  identified on SITL), :class:`Px4SihVehicle` (PX4's OFFBOARD velocity loop on SIH: a
+  dead time, then first order; identified on PX4 SITL) or :class:`FirstOrderVehicle`
+  (:func:`vehicle_step`: a first-order response, time constant τ, acceleration-limited).
+  All take the residual wind.
 - :class:`WindModel` — gusty wind as a velocity disturbance: a mean plus a 2-D
   Ornstein–Uhlenbeck gust (correlation time T, half of it shared by the whole swarm),
   its magnitude clipped at the configured peak, times the rejection factor of the
@@ -47,10 +49,13 @@ if TYPE_CHECKING:  # swarm.config imports this module (the vehicle model's param
 __all__ = [
     "ARDUCOPTER_KEYS",
     "ARDUCOPTER_RANGES",
+    "PX4_SIH_KEYS",
     "ArduCopterParams",
     "ArduCopterVehicle",
     "FirstOrderVehicle",
     "NoiseParams",
+    "Px4SihProfile",
+    "Px4SihVehicle",
     "SimError",
     "SimEvent",
     "SimResult",
@@ -58,6 +63,7 @@ __all__ = [
     "UwbNoise",
     "WindModel",
     "WindParams",
+    "profile_response",
     "setup_from_scenario",
     "sim_swarm",
     "simulate",
@@ -241,6 +247,41 @@ ARDUCOPTER_KEYS: tuple[str, ...] = tuple(
 )
 
 
+class _DeadTime:
+    """A setpoint history for a dead time ``delay_s``: (t_s, cmd (n, d)) oldest first;
+    before the first entry the setpoint is ``before`` (n, d)."""
+
+    def __init__(self, delay_s: float, before: np.ndarray) -> None:
+        self.delay_s = float(delay_s)
+        self._hist: list[tuple[float, np.ndarray]] = []
+        self._before = np.array(before, dtype=np.float64)
+
+    def push(self, t_s: float, cmd: np.ndarray) -> None:
+        """``cmd`` commanded at ``t_s`` (which must not decrease)."""
+        if self._hist and t_s < self._hist[-1][0]:
+            raise SimError(f"vehicle model: time went backwards ({self._hist[-1][0]} -> {t_s})")
+        self._hist.append((float(t_s), cmd))
+
+    def at(self, t_s: float) -> np.ndarray:
+        """The setpoint in force at t_s: the last one commanded at or before t_s − delay."""
+        due = t_s - self.delay_s + 1e-9
+        h = self._hist
+        k = 0
+        while k + 1 < len(h) and h[k + 1][0] <= due:
+            k += 1
+        if k:
+            self._before = h[k - 1][1]
+            del h[:k]
+        return h[0][1] if h and h[0][0] <= due else self._before
+
+    def reset(self, mask: np.ndarray, vel_mps: np.ndarray) -> None:
+        """Vehicles ``mask`` (n,) bool: every setpoint still to come into force is now
+        ``vel_mps`` (n, d)."""
+        for _t, c in self._hist:
+            c[mask] = vel_mps[mask]
+        self._before[mask] = vel_mps[mask]
+
+
 class FirstOrderVehicle:
     """:func:`vehicle_step` behind the vehicle-model interface (no state of its own)."""
 
@@ -267,9 +308,13 @@ class FirstOrderVehicle:
     ) -> tuple[np.ndarray, np.ndarray]:
         """Advance from t_s to t_s + dt_s under cmd_mps (see :class:`ArduCopterVehicle`)."""
         return vehicle_step(
-            pos_m, vel_mps, cmd_mps, disturbance_mps, dt_s,
+            pos_m, vel_mps, self._setpoint(cmd_mps, t_s), disturbance_mps, dt_s,
             tau_s=self.tau_s, a_max_mps2=self.a_max_mps2,
         )  # fmt: skip
+
+    def _setpoint(self, cmd_mps: np.ndarray, t_s: float) -> np.ndarray:
+        """The setpoint in force at ``t_s`` with ``cmd_mps`` commanded then: at once."""
+        return cmd_mps
 
     def reset(self, mask: np.ndarray, vel_mps: np.ndarray) -> None:
         """Nothing to forget: the state is the caller's (pos, vel)."""
@@ -317,10 +362,9 @@ class ArduCopterVehicle:
         self.track_err_m = np.zeros((n, dim))  # x_p − x (the wind's share left out)
         self.track_vel_mps = v0.copy()
         self.track_acc_mps2 = np.zeros((n, dim))
-        # setpoint history for the dead time: (t_s, cmd) oldest first; before the first
-        # entry the setpoint is the velocity the vehicles started with (a hold)
-        self._hist: list[tuple[float, np.ndarray]] = []
-        self._before = v0.copy()
+        # the setpoint history for the dead time; before the first entry the setpoint is
+        # the velocity the vehicles started with (a hold)
+        self._dead = _DeadTime(params.delay_s, v0)
 
     def reset(self, mask: np.ndarray, vel_mps: np.ndarray) -> None:
         """Restart the path of vehicles ``mask`` (n,) bool at ``vel_mps`` (n, d), no accel."""
@@ -333,21 +377,7 @@ class ArduCopterVehicle:
         self.track_err_m[m] = 0.0
         self.track_vel_mps[m] = v[m]
         self.track_acc_mps2[m] = 0.0
-        for _t, c in self._hist:
-            c[m] = v[m]
-        self._before[m] = v[m]
-
-    def _delayed(self, t_s: float) -> np.ndarray:
-        """The setpoint in force at t_s: the last one commanded at or before t_s − delay."""
-        due = t_s - self.p.delay_s + 1e-9
-        h = self._hist
-        k = 0
-        while k + 1 < len(h) and h[k + 1][0] <= due:
-            k += 1
-        if k:
-            self._before = h[k - 1][1]
-            del h[:k]
-        return h[0][1] if h and h[0][0] <= due else self._before
+        self._dead.reset(m, v)
 
     def _shape(self, sp: np.ndarray, dt_s: float) -> None:
         """One step of the path toward setpoint sp (n, d): ArduPilot's order of updates."""
@@ -396,9 +426,7 @@ class ArduCopterVehicle:
             raise SimError(
                 f"vehicle model: cmd_mps must have shape ({self.n}, {self.dim}), got {cmd.shape}"
             )
-        if self._hist and t_s < self._hist[-1][0]:
-            raise SimError(f"vehicle model: time went backwards ({self._hist[-1][0]} -> {t_s})")
-        self._hist.append((float(t_s), cmd))
+        self._dead.push(t_s, cmd)
         p = self.p
         k = max(1, math.ceil(dt_s / p.substep_s - 1e-9))
         h = dt_s / k
@@ -408,7 +436,7 @@ class ArduCopterVehicle:
         dist = np.asarray(disturbance_mps, dtype=np.float64)
         vt, at, err = self.track_vel_mps, self.track_acc_mps2, self.track_err_m
         for i in range(k):
-            self._shape(self._delayed(t_s + i * h), h)
+            self._shape(self._dead.at(t_s + i * h), h)
             demand = self.path_acc_mps2 + p.vel_p * (self.path_vel_mps + p.pos_p * err - vt)
             at += beta * (demand - at)
             vt_new = vt + at * h
@@ -420,17 +448,88 @@ class ArduCopterVehicle:
         return pos, vel
 
 
+@dataclass(frozen=True)
+class Px4SihProfile:
+    """PX4 v1.15.2 SITL (SIH) in OFFBOARD: its response to velocity setpoints.
+
+    A dead time ``delay_s``, then the first-order response ``tau_s`` with the acceleration
+    limit ``a_max_mps2`` (:func:`vehicle_step`). Identified on SIH with the velocity loop
+    and estimator settings ``bridges.px4_sih.PARAMS`` gives every instance (steps of 0.5,
+    1 and 2 m/s and a ramp to 1.5 m/s at 50 Hz, ``tests/sitl/_px4fly.py``; the dead time
+    includes the LOCAL_POSITION_NED the response was read from): RMS error 0.028 m/s,
+    largest 0.15 m/s; a first-order vehicle without the dead time misses it by 0.12 m/s.
+    """
+
+    delay_s: float = 0.2
+    tau_s: float = 0.3
+    a_max_mps2: float = 4.0
+
+
+#: The ``[vehicle]`` keys of model "px4-sih" (:class:`Px4SihProfile`'s fields).
+PX4_SIH_KEYS: tuple[str, ...] = tuple(f.name for f in fields(Px4SihProfile))
+
+
+class Px4SihVehicle(FirstOrderVehicle):
+    """n vehicles flying PX4's OFFBOARD velocity control as :class:`Px4SihProfile` says:
+    the setpoint in force at t is the one commanded at t − delay_s, followed to first
+    order with the acceleration limit (:class:`FirstOrderVehicle`). Frames ENU; shapes
+    (n, d); time comes in (``t_s``, not decreasing): pure, no clock."""
+
+    name = "px4-sih"
+
+    def __init__(self, profile: Px4SihProfile, n: int, dim: int) -> None:
+        if not profile.delay_s >= 0:
+            raise SimError(f"vehicle model 'px4-sih': delay_s must be >= 0, got {profile}")
+        super().__init__(profile.tau_s, profile.a_max_mps2)
+        self.p = profile
+        self._dead = _DeadTime(profile.delay_s, np.zeros((n, dim)))
+
+    def _setpoint(self, cmd_mps: np.ndarray, t_s: float) -> np.ndarray:
+        """The setpoint commanded delay_s before ``t_s`` (``cmd_mps`` is commanded now)."""
+        self._dead.push(t_s, np.array(cmd_mps, dtype=np.float64))
+        return self._dead.at(t_s)
+
+    def reset(self, mask: np.ndarray, vel_mps: np.ndarray) -> None:
+        """The setpoints of vehicles ``mask`` still to come into force become ``vel_mps``."""
+        self._dead.reset(np.asarray(mask, dtype=bool), np.asarray(vel_mps, dtype=np.float64))
+
+
+def profile_response(profile: Px4SihProfile, t_s: np.ndarray, cmd_mps: np.ndarray, *,
+                     dt_s: float = 0.01) -> np.ndarray:
+    """Velocity (N,) m/s at the times ``t_s`` (N,) s, ascending, of one
+    :class:`Px4SihVehicle` at rest commanded ``cmd_mps`` (N,) m/s along one axis (linear
+    between samples, 0 before the first)."""
+    t_s = np.asarray(t_s, dtype=np.float64)
+    cmd_mps = np.asarray(cmd_mps, dtype=np.float64)
+    if t_s.ndim != 1 or t_s.shape != cmd_mps.shape or len(t_s) < 2:
+        raise SimError(f"profile_response: t_s and cmd_mps must be (N,) with N >= 2, got "
+                       f"{t_s.shape} and {cmd_mps.shape}")
+    grid = np.arange(float(t_s[0]), float(t_s[-1]) + dt_s, dt_s)
+    cmd = np.interp(grid, t_s, cmd_mps, left=0.0)
+    vehicle = Px4SihVehicle(profile, 1, 1)
+    pos, vel = np.zeros((1, 1)), np.zeros((1, 1))
+    out = np.empty_like(grid)
+    for k, c in enumerate(cmd):
+        pos, vel = vehicle.step(pos, vel, np.array([[c]]), np.zeros((1, 1)),
+                                t_s=float(grid[k]), dt_s=dt_s)
+        out[k] = vel[0, 0]
+    return np.interp(t_s, grid + dt_s, out, left=0.0)
+
+
 def vehicle_model(cfg: Any, n: int, dim: int) -> FirstOrderVehicle | ArduCopterVehicle:
     """The vehicle model a ``[vehicle]`` config (``swarm.config.VehicleConfig``) names.
 
-    ``cfg.model``: "first-order" (tau_s, a_max_mps2) or "arducopter" (delay_s,
+    ``cfg.model``: "first-order" (tau_s, a_max_mps2), "arducopter" (delay_s,
     accel_max_mps2, jerk_max_mps3, lag_s, pos_p, vel_p, accel_z_max_mps2,
-    jerk_z_max_mps3); a config
+    jerk_z_max_mps3) or "px4-sih" (delay_s, tau_s, a_max_mps2); a config
     without ``model`` is first-order. n vehicles in d = 2 or 3 dimensions, at rest.
     """
     kind = getattr(cfg, "model", "first-order")
     if kind == "first-order":
         return FirstOrderVehicle(float(cfg.tau_s), float(cfg.a_max_mps2))
+    if kind == "px4-sih":
+        return Px4SihVehicle(Px4SihProfile(**{k: float(getattr(cfg, k)) for k in PX4_SIH_KEYS}),
+                             n, dim)
     if kind == "arducopter":
         d = ArduCopterParams()
         params = ArduCopterParams(
@@ -440,7 +539,8 @@ def vehicle_model(cfg: Any, n: int, dim: int) -> FirstOrderVehicle | ArduCopterV
             }
         )
         return ArduCopterVehicle(params, n, dim)
-    raise SimError(f"vehicle model {kind!r} is not one of 'first-order', 'arducopter'")
+    raise SimError(f"vehicle model {kind!r} is not one of 'first-order', 'arducopter', "
+                   "'px4-sih'")
 
 
 # ---------------------------------------------------------------------- wind

@@ -163,3 +163,36 @@ def test_bridge_killed_mid_flight_px4_leaves_offboard_and_the_swarm_holds(
         assert drift_m < 0.5, drift_m
     finally:
         no_process_left(run)
+
+
+# ---------------------------------------------------------------- the PX4 profile
+def _t50(t_s, vel, start_s: float, target: float) -> float:
+    """Seconds from ``start_s`` until ``vel`` first reaches half of ``target``."""
+    for t, v in zip(t_s, vel, strict=True):
+        if t >= start_s and v >= 0.5 * target:
+            return t - start_s
+    return math.inf
+
+
+def test_px4_profile_matches_sih(tmp_path: Path) -> None:
+    """One PX4 (SIH, the instances' tuned velocity loop) flies steps of 0.5, 1 and 2 m/s
+    and a ramp; swarm.sim.Px4SihProfile, fed the same setpoints, gives the same response
+    within RMS 0.06 m/s, 0.35 m/s at worst and each step's half-rise time within 0.1 s."""
+    from _px4fly import fly
+
+    from bridges.px4_sih import Px4Sih
+    from swarm.sim import Px4SihProfile, profile_response
+
+    with Px4Sih().lease(1) as lease:
+        got = fly(Path(PX4_DIR), tmp_path / "px4", instance=lease.instances[0])
+    t, cmd, vel = (np.array(got[k]) for k in ("t_s", "cmd_mps", "vel_mps"))
+    model = profile_response(Px4SihProfile(), t, cmd)
+    err = model - vel
+    rms = float(np.sqrt(np.mean(err ** 2)))
+    first_order = profile_response(Px4SihProfile(delay_s=0.0), t, cmd) - vel
+    summary = (f"rms {rms:.3f} max {np.abs(err).max():.3f} (first order without the dead "
+               f"time: rms {np.sqrt(np.mean(first_order ** 2)):.3f})")
+    assert rms <= 0.06 and np.abs(err).max() <= 0.35, summary
+    for start, target in ((2.0, 0.5), (10.0, 1.0), (19.0, 2.0)):
+        assert abs(_t50(t, model, start, target) - _t50(t, vel, start, target)) <= 0.1, (
+            start, _t50(t, model, start, target), _t50(t, vel, start, target), summary)

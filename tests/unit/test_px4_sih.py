@@ -264,3 +264,53 @@ def test_px4_pre_arm_check_and_estimator_health_from_telemetry() -> None:
     state = ap.vehicle_state(2, origin=None, counters=LinkCounters(), watchdog="start",
                              since_mono=0.0)
     assert state.ekf_ok is ekf_ready(flags)
+def test_px4_profile_response_is_a_dead_time_then_first_order() -> None:
+    import math
+
+    import numpy as np
+
+    from swarm.sim import Px4SihProfile, SimError, profile_response
+
+    prof = Px4SihProfile(delay_s=0.2, tau_s=0.3, a_max_mps2=100.0)
+    t = np.arange(0.0, 5.0, 0.02)
+    cmd = np.where(t >= 1.0, 1.0, 0.0)
+    v = profile_response(prof, t, cmd)
+    assert np.all(v[t < 1.2 - 1e-9] == 0.0)  # nothing before the dead time is over
+    t50 = t[np.argmax(v >= 0.5)] - 1.0
+    assert t50 == pytest.approx(0.2 + 0.3 * math.log(2.0), abs=0.03)
+    assert v[-1] == pytest.approx(1.0, abs=1e-3)
+    slow = profile_response(Px4SihProfile(a_max_mps2=1.0), t, 2.0 * cmd)
+    assert np.max(np.diff(slow) / 0.02) <= 1.0 + 1e-6  # the acceleration limit
+    with pytest.raises(SimError, match="must be"):
+        profile_response(prof, t, cmd[:-1])
+
+
+
+
+def test_px4_sih_vehicle_model_from_the_scenario_flies_in_the_batch_simulator() -> None:
+    """``[vehicle] model = "px4-sih"``: the profile's dead time by default, its keys only,
+    the same vehicle in swarm.sim.vehicle_model (2-D batch simulator, 3-D swarm vehicles)."""
+    import numpy as np
+
+    from swarm.config import ConfigError, parse_scenario
+    from swarm.sim import Px4SihProfile, Px4SihVehicle, vehicle_model
+
+    text = load_scenario("paper").source_text
+    head, rest = text.split("[vehicle]", 1)
+    tail = rest[rest.index("[noise]"):]
+    sc = parse_scenario(head + '[vehicle]\nmodel = "px4-sih"\ntau_s = 0.25\n\n' + tail)
+    assert (sc.vehicle.model, sc.vehicle.delay_s, sc.vehicle.tau_s) == ("px4-sih", 0.2, 0.25)
+    with pytest.raises(ConfigError, match="lag_s: is a key of model 'arducopter'"):
+        parse_scenario(head + '[vehicle]\nmodel = "px4-sih"\nlag_s = 0.1\n\n' + tail)
+    for dim in (2, 3):
+        v = vehicle_model(sc.vehicle, 2, dim)
+        assert isinstance(v, Px4SihVehicle) and v.p == Px4SihProfile(tau_s=0.25)
+    # a step: nothing during the dead time, then the first-order rise
+    v = vehicle_model(sc.vehicle, 1, 2)
+    pos, vel = np.zeros((1, 2)), np.zeros((1, 2))
+    speeds = []
+    for k in range(100):
+        pos, vel = v.step(pos, vel, np.array([[1.0, 0.0]]), np.zeros((1, 2)),
+                          t_s=k * 0.01, dt_s=0.01)
+        speeds.append(float(vel[0, 0]))
+    assert max(speeds[:20]) == 0.0 and speeds[20] > 0.0 and speeds[-1] > 0.9  # 0.2 s dead
