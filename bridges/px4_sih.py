@@ -84,8 +84,23 @@ READY_WORDS: Final[tuple[str, ...]] = ("Startup script returned successfully",)
 #:   to 1.5 m/s) 0.42/0.92/1.80 m/s after 4-5 s (10-20 % short), half-rise 0.6 s, and
 #:   the paper broke all three links (-0.75, -0.65, -0.92 m) with mavlink positions.
 #:   Tuned: 0.51/1.02/1.99 m/s, half-rise 0.44 s, 90 % at 0.9-1.1 s, overshoot <= 8 %.
+#: - EKF2's sensor noise set to SIH's own (sih.cpp: gyro 0.14/0.07/0.03 rad/s, accel
+#:   0.5/1.7/1.4 m/s2 per 250 Hz sample, GPS 0.2 m and 0.06-0.08 m/s white at 20 Hz with
+#:   no delay), as one sets EKF2 to a real airframe's sensors: EKF2_GYR_NOISE 0.1
+#:   (default 0.015), EKF2_ACC_NOISE 1.0 (0.35), EKF2_GPS_P_NOISE 0.2 (0.5),
+#:   EKF2_GPS_V_NOISE 0.1 (0.3), EKF2_GPS_DELAY 0 (110 ms). With the defaults EKF2
+#:   trusted a gyro ten times noisier than it assumed: its horizontal velocity was
+#:   0.28-0.38 m/s RMS off the truth (slowly: a tilt error leaking gravity; along north
+#:   it followed only 0.05-0.2 of the true velocity), and PX4's velocity loop, which
+#:   flies that estimate, let the copters wander by as much; the paper's links broke
+#:   with the autopilot's positions and held by 0.017 m with the simulator's. Set:
+#:   0.13-0.15 m/s and position 0.07-0.09 m RMS off (was 0.15-0.26 m), and the paper
+#:   held every link on the autopilot's positions (+1.19 / +0.63 / +0.20 m).
 PARAMS: Final[dict[str, float]] = {"COM_OBL_RC_ACT": 5, "COM_OF_LOSS_T": 1.0,
-                                   "MPC_XY_VEL_I_ACC": 2.0, "MPC_XY_VEL_P_ACC": 2.5}
+                                   "MPC_XY_VEL_I_ACC": 2.0, "MPC_XY_VEL_P_ACC": 2.5,
+                                   "EKF2_GYR_NOISE": 0.1, "EKF2_ACC_NOISE": 1.0,
+                                   "EKF2_GPS_P_NOISE": 0.2, "EKF2_GPS_V_NOISE": 0.1,
+                                   "EKF2_GPS_DELAY": 0.0}
 
 
 def px4_ports(instance: int) -> dict[str, int]:

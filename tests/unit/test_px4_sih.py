@@ -77,6 +77,7 @@ def test_specs_homes_env_and_hooks(tmp_path: Path) -> None:
     params = (s.hook_dir / "px4-rc.params").read_text().splitlines()
     assert "param set SIH_LOC_H0 600" in params
     assert "param set COM_OBL_RC_ACT 5" in params and "param set COM_OF_LOSS_T 1" in params
+    assert "param set EKF2_GYR_NOISE 0.1" in params and "param set EKF2_GPS_DELAY 0" in params
     mav = (s.hook_dir / "px4-rc.mavlink").read_text()
     assert "-u 14593 -r 4000000 -f -m custom -o 14613" in mav
     assert "-u 19463 -r 400000 -m custom -o 19423" in mav
