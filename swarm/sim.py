@@ -457,7 +457,9 @@ class Px4SihProfile:
     and estimator settings ``bridges.px4_sih.PARAMS`` gives every instance (steps of 0.5,
     1 and 2 m/s and a ramp to 1.5 m/s at 50 Hz, ``tests/sitl/_px4fly.py``; the dead time
     includes the LOCAL_POSITION_NED the response was read from): RMS error 0.028 m/s,
-    largest 0.15 m/s; a first-order vehicle without the dead time misses it by 0.12 m/s.
+    largest 0.15 m/s with EKF2's default noise settings (a first-order vehicle without
+    the dead time: 0.12 m/s); with the instances' EKF2 settings within the comparison
+    test's bounds (``tests/sitl/test_px4_sih.py``: RMS <= 0.06 m/s).
     """
 
     delay_s: float = 0.2
