@@ -281,7 +281,7 @@ class _Pipeline:
         self.pubs = [bus.publisher(keys.agent_key(sw, a, "uwb"), reliable=True, express=True)
                      for a in self.ids]
         self.agents = [
-            _Proc([sys.executable, "-m", "agents.daemon", "--id", a, "--scenario", scenario_arg,
+            _Proc([sys.executable, "-m", "agents.agent", "--id", a, "--scenario", scenario_arg,
                    "--connect", endpoint])
             for a in self.ids
         ]

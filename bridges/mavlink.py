@@ -141,10 +141,7 @@ def bridge_alive_key(swarm: str, agent: str) -> str:
     """
     from swarm import keys
 
-    make = getattr(keys, "process_alive_key", None)  # if the key module grows a builder
-    if make is not None:
-        return str(make(swarm, agent, "bridge"))
-    return keys.alive_key(swarm, agent) + "/bridge"
+    return keys.process_alive_key(swarm, agent, "bridge")
 
 
 @dataclass(frozen=True)

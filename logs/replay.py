@@ -8,7 +8,7 @@ see a replay as they see a live swarm. ``--start``/``--end`` cut the recording (
 from its first message), ``--topics GLOB`` (repeatable; fnmatch on the key) selects keys.
 
 ``--verify`` re-runs each agent's :class:`swarm.control.AgentController` (built exactly as
-the daemon builds it, :func:`agents.daemon.build_controller`) on that agent's recorded
+the daemon builds it, :func:`agents.agent.derive.build_controller`) on that agent's recorded
 inputs, one step per recorded control-step command (``cmd.src_t_ns != 0``; the daemon's
 timer holds carry 0 and are skipped): the own position sample with ``t_ns ==
 cmd.src_t_ns`` (``uwb``, or the ``state``'s ``scenario_pos_m``), the neighbour poses named
@@ -199,7 +199,7 @@ def _decoded(rec: Recording) -> dict[tuple[str, str], list[Any]]:
 
 def verify(rec: Recording, scenario: Any) -> VerifyReport:
     """Re-run every agent's controller on its recorded inputs (see the module docstring)."""
-    from agents.daemon import build_controller
+    from agents.agent.derive import build_controller
 
     data = _decoded(rec)
     report = VerifyReport({})

@@ -15,7 +15,7 @@ _COMMANDS: dict[str, tuple[str, str, str]] = {
     "check": ("swarm.tools", "check_main", "stability report of a scenario or edge list"),
     "simulate": ("swarm.tools", "simulate_main", "batch simulation of a scenario, with a verdict"),
     "router": ("swarm.bus", "router_main", "run a zenoh router for multi-host set-ups"),
-    "agent": ("agents.daemon", "main", "per-UAV agent daemon (FOV control)"),
+    "agent": ("agents.agent.cli", "main", "per-UAV agent daemon (FOV control)"),
     "up": ("agents.launch", "main", "run a whole swarm on this machine, record and report"),
     "monitor": ("agents.monitor", "main", "ground-station live view"),
     "vehicles": ("bridges.vehicle", "main", "simulated MAVLink vehicles (and their UWB tags)"),

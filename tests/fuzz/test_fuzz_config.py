@@ -2,7 +2,7 @@
 
 Contract (issue 7, item 2): any text gives either ConfigError, whose message starts with
 the source name, or a Scenario the rest of the system can use: every number finite, a
-seed numpy accepts, a controller for every agent (agents.daemon.build_controller, as the
+seed numpy accepts, a controller for every agent (agents.agent.derive.build_controller, as the
 daemon and ``swarm replay --verify`` build it) and a few simulation steps that run.
 TOML itself allows ``nan`` and ``inf``, so they are among the mutations.
 """
@@ -102,7 +102,7 @@ def _floats(obj: Any, path: str = "") -> list[tuple[str, float]]:
 
 def check_usable(sc: Scenario) -> None:
     """What 'a valid Scenario' means to the processes that receive one."""
-    from agents.daemon import build_controller
+    from agents.agent import build_controller
     from swarm.sim import simulate
 
     bad = [(p, v) for p, v in _floats(sc) if not math.isfinite(v)]

@@ -1,10 +1,10 @@
-"""agents.daemon.CollisionGate: which collision candidates' poses an agent needs."""
+"""agents.agent.CollisionGate: which collision candidates' poses an agent needs."""
 
 from __future__ import annotations
 
 import pytest
 
-from agents.daemon import CollisionGate, gate_for
+from agents.agent import CollisionGate, gate_for
 from swarm.config import load_scenario
 
 MS = 1_000_000

@@ -1,4 +1,4 @@
-"""The agent daemon's pure state machine (agents.daemon.AgentCore), without zenoh.
+"""The agent daemon's pure state machine (agents.agent.core.AgentCore), without zenoh.
 
 Times are injected: ``mono`` is the receiver's monotonic arrival time, sample ``t_ns`` the
 sender's clock (deliberately offset from ``mono`` so that a mix-up shows).
@@ -11,7 +11,7 @@ import math
 import numpy as np
 import pytest
 
-from agents.daemon import (
+from agents.agent import (
     REASON_CTL_HOLD,
     REASON_CTL_LAND,
     REASON_ESTOP,
@@ -384,7 +384,7 @@ def test_final_command_and_status_on_shutdown(scenario):
 
 
 def test_watchers_are_the_in_neighbours_off_cycles(scenario):
-    from agents.daemon import watchers_of
+    from agents.agent import watchers_of
 
     # paper: uav1 -> uav2 -> uav3 -> uav4
     assert [watchers_of(scenario, a) for a in scenario.ids] == [(), ("uav1",), ("uav2",),
@@ -456,7 +456,7 @@ def test_restarted_leader_keeps_the_reference_origin_when_its_vehicle_is_armed(s
 
 
 def test_resume_file_round_trip_window_and_bad_content(tmp_path):
-    from agents.daemon import RESUME_WINDOW_S, ResumeFile
+    from agents.agent import RESUME_WINDOW_S, ResumeFile
 
     f = ResumeFile(tmp_path / "state", "paper", "uav4")
     assert f.load(10 * S) is None  # none yet
