@@ -23,7 +23,7 @@ import pytest
 
 from agents.agent.runtime import AgentRuntime
 from swarm import keys
-from swarm.bus import Bus, BusOptions
+from swarm.bus import Bus, BusError, BusOptions
 from swarm.config import load_scenario
 from swarm.messages import AgentStatus, Pose, Uwb, VelocityCmd
 
@@ -149,3 +149,16 @@ def test_two_runtimes_in_one_process_and_closing_one_leaves_the_other(
         with seen.cond:
             assert len(seen.cmds["uav4"]) == n_uav4  # nothing after the final command
     assert not rt["uav3"].running
+
+
+def test_a_runtime_that_cannot_open_raises_bus_error_and_holds_nothing(
+        zenoh_endpoint: str) -> None:
+    """A client with no router to reach: BusError from open (``swarm agent`` exits 1), no
+    worker left, and close stays harmless."""
+    rt = AgentRuntime(SCENARIO, "uav3", BusOptions(mode="client", connect=(zenoh_endpoint,)))
+    with pytest.raises(BusError, match="cannot open zenoh session"):
+        rt.open()
+    assert not rt.running
+    rt.close()
+    with pytest.raises(RuntimeError, match="run"):
+        rt.run(threading.Event())
