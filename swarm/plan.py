@@ -72,7 +72,7 @@ class GateSizing(NamedTuple):
 
 @dataclass(frozen=True)
 class GateSpec:
-    """What sizes an agent's collision gate (see ``agents.daemon.CollisionGate``).
+    """What sizes an agent's collision gate (see ``agents.agent.gate.CollisionGate``).
 
     speed_mps: the larger of the followers' and the leader's speed limits plus
     ``GATE_SPEED_MARGIN_MPS``; r_c_m: the collision radius R_c; nominal_stale_s: the
