@@ -274,49 +274,56 @@ class MonitorModel:
                 out.append((src, _missing_link(dst)))
         return out
 
+    def _agent_alarms(self, agent: str, now_s: float) -> list[Alarm]:
+        """One agent's own alarms at ``now_s``: liveliness, data age, invalid inputs and
+        what its status says (the link alarms are :meth:`alarms`')."""
+        out: list[Alarm] = []
+        view = self._agents[agent]
+        if view.alive is False and view.ever_alive:
+            out.append(Alarm("crit", "lost", agent, f"{agent} lost (liveliness token gone)"))
+        elif view.expected and view.alive is not True and view.last_s:
+            # Its UAV is heard (bridge state, its own old data) but no agent token is:
+            # a monitor started after the agent died must say so too.
+            out.append(Alarm("crit", "lost", agent,
+                             f"{agent} lost (no liveliness token, its UAV is heard)"))
+        for role, alive in sorted(view.processes.items()):
+            if not alive:
+                out.append(Alarm("crit", "lost", agent, f"{agent} {role} process lost"))
+        if not view.last_s:
+            if view.expected:
+                out.append(Alarm("warn", "no_data", agent, f"no data from {agent} yet"))
+            return out
+        for kind in ("pose", "status", "state"):
+            age = self._age(view, kind, now_s)
+            if age is not None and age > self.stale_s:
+                out.append(
+                    Alarm("warn", "stale", agent, f"{agent} {kind} stale: {age:.1f} s old")
+                )
+        if view.invalid:
+            out.append(
+                Alarm("warn", "invalid", agent, f"{agent}: {view.invalid} invalid payload(s)")
+            )
+        status = view.status
+        if status is not None:
+            bad = sum(status.invalid.values())
+            if bad:
+                out.append(
+                    Alarm("warn", "invalid", agent, f"{agent} dropped {bad} invalid input(s)")
+                )
+            if status.mode == "estop":
+                out.append(Alarm("crit", "estop", agent, f"{agent} emergency stop latched"))
+            elif status.mode == "hold":
+                reason = status.hold_reason or "no reason given"
+                out.append(Alarm("warn", "hold", agent, f"{agent} hold: {reason}"))
+            if status.yaw_mismatch:
+                out.append(Alarm("warn", "yaw", agent, f"{agent} yaw differs from scenario"))
+        return out
+
     def alarms(self, now_s: float) -> list[Alarm]:
         """Every alarm that holds at ``now_s``, critical first."""
         out: list[Alarm] = []
         for agent in self.agent_ids:
-            view = self._agents[agent]
-            if view.alive is False and view.ever_alive:
-                out.append(Alarm("crit", "lost", agent, f"{agent} lost (liveliness token gone)"))
-            elif view.expected and view.alive is not True and view.last_s:
-                # Its UAV is heard (bridge state, its own old data) but no agent token is:
-                # a monitor started after the agent died must say so too.
-                out.append(Alarm("crit", "lost", agent,
-                                 f"{agent} lost (no liveliness token, its UAV is heard)"))
-            for role, alive in sorted(view.processes.items()):
-                if not alive:
-                    out.append(Alarm("crit", "lost", agent, f"{agent} {role} process lost"))
-            if not view.last_s:
-                if view.expected:
-                    out.append(Alarm("warn", "no_data", agent, f"no data from {agent} yet"))
-                continue
-            for kind in ("pose", "status", "state"):
-                age = self._age(view, kind, now_s)
-                if age is not None and age > self.stale_s:
-                    out.append(
-                        Alarm("warn", "stale", agent, f"{agent} {kind} stale: {age:.1f} s old")
-                    )
-            if view.invalid:
-                out.append(
-                    Alarm("warn", "invalid", agent, f"{agent}: {view.invalid} invalid payload(s)")
-                )
-            status = view.status
-            if status is not None:
-                bad = sum(status.invalid.values())
-                if bad:
-                    out.append(
-                        Alarm("warn", "invalid", agent, f"{agent} dropped {bad} invalid input(s)")
-                    )
-                if status.mode == "estop":
-                    out.append(Alarm("crit", "estop", agent, f"{agent} emergency stop latched"))
-                elif status.mode == "hold":
-                    reason = status.hold_reason or "no reason given"
-                    out.append(Alarm("warn", "hold", agent, f"{agent} hold: {reason}"))
-                if status.yaw_mismatch:
-                    out.append(Alarm("warn", "yaw", agent, f"{agent} yaw differs from scenario"))
+            out.extend(self._agent_alarms(agent, now_s))
         for agent, link in self.links():
             if link.sector < 0:
                 continue

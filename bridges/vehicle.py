@@ -464,17 +464,7 @@ class SimVehicle:
         if not self.armed:
             return np.zeros(3)
         if self.taking_off_to_m is not None:
-            err = self.taking_off_to_m - (self.pos_m[2] - self.home_m[2])
-            if err <= 0.05:
-                self.taking_off_to_m = None
-                self._event(t_s, "takeoff_done", alt_m=round(float(self.pos_m[2]), 3))
-                if self.px4:
-                    self._set_mode(t_s, "AUTO.LOITER")
-                else:
-                    self.sp = _Setpoint()
-                    self.guided_expired = True
-                return np.zeros(3)
-            return np.array([0.0, 0.0, min(p.takeoff_speed_mps, 1.5 * err + 0.2)])
+            return self._takeoff_velocity(t_s)
         if self.mode in ("LAND", "AUTO.LAND"):
             return np.array([0.0, 0.0, -p.land_speed_mps])
         if self.mode in ("LOITER", "AUTO.LOITER", "POSCTL") and self.hold_pos_m is not None:
@@ -487,25 +477,45 @@ class SimVehicle:
                 self._set_mode(t_s, "AUTO.LAND" if self.px4 else "LAND")
             return np.clip(err_m, -3.0, 3.0)
         if self.mode in ("GUIDED", "OFFBOARD"):
-            age = t_s - self.sp.t_s
-            if self.px4 and age > p.offboard_loss_s and self.mode == "OFFBOARD":
-                self._event(t_s, "offboard_loss")
-                self._set_mode(t_s, "AUTO.LOITER")
-                return np.zeros(3)
-            if not self.px4 and age > p.guid_timeout_s:
-                if not self.guided_expired:
-                    self.guided_expired = True
-                    self._event(t_s, "guided_timeout")
-                return np.zeros(3)
-            vel = self.sp.vel_enu_mps.copy()
-            if not self.flying:
-                if self.px4 and vel[2] > 0.1:
-                    self.flying = True  # PX4 climbs by velocity in OFFBOARD
-                    self._event(t_s, "liftoff")
-                else:
-                    return np.zeros(3)
-            return vel
+            return self._setpoint_velocity(t_s)
         return np.zeros(3)
+
+    def _takeoff_velocity(self, t_s: float) -> np.ndarray:
+        """The climb to the take-off altitude; at it, the autopilot's post-take-off hold."""
+        err = self.taking_off_to_m - (self.pos_m[2] - self.home_m[2])
+        if err > 0.05:
+            return np.array([0.0, 0.0, min(self.params.takeoff_speed_mps, 1.5 * err + 0.2)])
+        self.taking_off_to_m = None
+        self._event(t_s, "takeoff_done", alt_m=round(float(self.pos_m[2]), 3))
+        if self.px4:
+            self._set_mode(t_s, "AUTO.LOITER")
+        else:
+            self.sp = _Setpoint()
+            self.guided_expired = True
+        return np.zeros(3)
+
+    def _setpoint_velocity(self, t_s: float) -> np.ndarray:
+        """GUIDED / OFFBOARD: the setpoint's velocity, or zero once it is too old (each
+        autopilot's own timeout) or before lift-off."""
+        p = self.params
+        age = t_s - self.sp.t_s
+        if self.px4 and age > p.offboard_loss_s and self.mode == "OFFBOARD":
+            self._event(t_s, "offboard_loss")
+            self._set_mode(t_s, "AUTO.LOITER")
+            return np.zeros(3)
+        if not self.px4 and age > p.guid_timeout_s:
+            if not self.guided_expired:
+                self.guided_expired = True
+                self._event(t_s, "guided_timeout")
+            return np.zeros(3)
+        vel = self.sp.vel_enu_mps.copy()
+        if not self.flying:
+            if self.px4 and vel[2] > 0.1:
+                self.flying = True  # PX4 climbs by velocity in OFFBOARD
+                self._event(t_s, "liftoff")
+            else:
+                return np.zeros(3)
+        return vel
 
     def update_yaw(self, t_s: float, dt_s: float, vel_target_mps: np.ndarray) -> None:
         """Slew the heading toward the setpoint's yaw (rate-limited); see the module doc."""

@@ -549,6 +549,46 @@ class Recording:
         return _chunk_messages(records, self.path, off)
 
 
+def _parse_summary(p: str, summary: bytes, recover_hint: str) -> tuple[
+        dict[int, Schema], dict[int, Channel], list[ChunkIndex], list[AttachmentIndex],
+        list[MetadataIndex], Statistics | None]:
+    """The summary section's records: (schemas, channels, chunk indexes, attachment
+    indexes, metadata indexes, statistics); McapFormatError when it does not parse."""
+    schemas: dict[int, Schema] = {}
+    raw_channels: dict[int, Channel] = {}
+    chunks: list[ChunkIndex] = []
+    attachment_idx: list[AttachmentIndex] = []
+    metadata_idx: list[MetadataIndex] = []
+    stats: Statistics | None = None
+    off = 0
+    try:
+        while off < len(summary):
+            op, length = _OPLEN.unpack_from(summary, off)
+            body = summary[off + 9:off + 9 + length]
+            if len(body) != length:
+                raise McapFormatError(p, "summary record cut short")
+            if op == Opcode.SCHEMA:
+                s = _parse(Schema, body)
+                schemas[s.id] = s  # type: ignore[attr-defined]
+            elif op == Opcode.CHANNEL:
+                c = _parse(Channel, body)
+                raw_channels[c.id] = c  # type: ignore[attr-defined]
+            elif op == Opcode.CHUNK_INDEX:
+                chunks.append(_parse(ChunkIndex, body))  # type: ignore[arg-type]
+            elif op == Opcode.ATTACHMENT_INDEX:
+                attachment_idx.append(_parse(AttachmentIndex, body))  # type: ignore[arg-type]
+            elif op == Opcode.METADATA_INDEX:
+                metadata_idx.append(_parse(MetadataIndex, body))  # type: ignore[arg-type]
+            elif op == Opcode.STATISTICS:
+                stats = _parse(Statistics, body)  # type: ignore[assignment]
+            off += 9 + length
+    except (struct.error, UnicodeDecodeError, ValueError) as err:
+        if isinstance(err, McapFormatError):
+            raise
+        raise McapFormatError(p, f"summary does not parse ({err}){recover_hint}") from None
+    return schemas, raw_channels, chunks, attachment_idx, metadata_idx, stats
+
+
 def open_recording(path: str | os.PathLike[str]) -> Recording:
     """Open a finished MCAP file through its footer and summary.
 
@@ -589,38 +629,8 @@ def open_recording(path: str | os.PathLike[str]) -> Recording:
             crc = zlib.crc32(bytes(buf[foot:foot + 9 + 16]), crc)
             if crc != summary_crc:
                 raise McapFormatError(p, f"summary CRC mismatch (corrupt file){recover_hint}")
-        schemas: dict[int, Schema] = {}
-        raw_channels: dict[int, Channel] = {}
-        chunks: list[ChunkIndex] = []
-        attachment_idx: list[AttachmentIndex] = []
-        metadata_idx: list[MetadataIndex] = []
-        stats: Statistics | None = None
-        off = 0
-        try:
-            while off < len(summary):
-                op, length = _OPLEN.unpack_from(summary, off)
-                body = summary[off + 9:off + 9 + length]
-                if len(body) != length:
-                    raise McapFormatError(p, "summary record cut short")
-                if op == Opcode.SCHEMA:
-                    s = _parse(Schema, body)
-                    schemas[s.id] = s  # type: ignore[attr-defined]
-                elif op == Opcode.CHANNEL:
-                    c = _parse(Channel, body)
-                    raw_channels[c.id] = c  # type: ignore[attr-defined]
-                elif op == Opcode.CHUNK_INDEX:
-                    chunks.append(_parse(ChunkIndex, body))  # type: ignore[arg-type]
-                elif op == Opcode.ATTACHMENT_INDEX:
-                    attachment_idx.append(_parse(AttachmentIndex, body))  # type: ignore[arg-type]
-                elif op == Opcode.METADATA_INDEX:
-                    metadata_idx.append(_parse(MetadataIndex, body))  # type: ignore[arg-type]
-                elif op == Opcode.STATISTICS:
-                    stats = _parse(Statistics, body)  # type: ignore[assignment]
-                off += 9 + length
-        except (struct.error, UnicodeDecodeError, ValueError) as err:
-            if isinstance(err, McapFormatError):
-                raise
-            raise McapFormatError(p, f"summary does not parse ({err}){recover_hint}") from None
+        schemas, raw_channels, chunks, attachment_idx, metadata_idx, stats = _parse_summary(
+            p, summary, recover_hint)
         if not chunks and stats is not None and stats.message_count > 0:
             result = scan(p, _buf=buf)  # summary without chunk indexes: read sequentially
             if result.error is not None:
