@@ -14,6 +14,9 @@ same way, from its ``pose`` messages on the recorder's clock (log_time):
   landed it. The figures show every sample.
 - **Distances**: every pair at every pose sample of either agent (the other's latest).
 - **max speed**: the largest commanded speed ‖cmd.vel_mps[:2]‖.
+- **Holds**: every stretch of ``hold`` commands per agent (``holds`` in the JSON: agent,
+  from_s and to_s on the recording's clock from its start, to_s None when it still held
+  at the end, the first reason): an overloaded agent that held and flew on shows here.
 - **Events**: hold and stale (cmd mode/reason transitions and status), clamp (a
   recomputed barrier within the numerical guard ε = eps_frac·ρ² of its boundary,
   entries), collision radius entries (pair distance < R_c), plus the recording's own
@@ -345,6 +348,7 @@ class Verdict:
     latency_ms: dict[str, Any]
     samples: int
     invalid_samples: int
+    holds: list[dict[str, Any]] = field(default_factory=list)
 
     @property
     def ok(self) -> bool:
@@ -371,7 +375,25 @@ class Verdict:
             "latency_ms": self.latency_ms,
             "samples": self.samples,
             "invalid_samples": self.invalid_samples,
+            "holds": self.holds,
         }
+
+
+def _hold_episodes(fd: FlightData) -> list[dict[str, Any]]:
+    """Every stretch of ``hold`` commands of each agent (see the module docstring), in
+    order of agent then time."""
+    out: list[dict[str, Any]] = []
+    for agent, meta in fd.cmd_meta.items():
+        cur: dict[str, Any] | None = None
+        for log_ns, mode, reason, _t, _src in meta:
+            t_s = (log_ns - fd.t0_ns) / 1e9
+            if mode == "hold" and cur is None:
+                cur = {"agent": agent, "from_s": t_s, "to_s": None, "reason": reason}
+                out.append(cur)
+            elif mode != "hold" and cur is not None:
+                cur["to_s"] = t_s
+                cur = None
+    return out
 
 
 def _transitions(flags: np.ndarray) -> int:
@@ -460,7 +482,7 @@ def compute_verdict(fd: FlightData, margins: list[EdgeMargins] | None = None,
     latency = _latencies(fd, log)
     samples = sum(len(p.t_ns) for p in fd.poses.values())
     return Verdict(held, per_edge, min_margin, min_dist, max_speed, events, log, loss, latency,
-                   samples, fd.invalid_samples)
+                   samples, fd.invalid_samples, holds=_hold_episodes(fd))
 
 
 # ----------------------------------------------------------------------------- figures
@@ -653,6 +675,10 @@ def _text(v: Verdict) -> str:
                          f"max {st['max']:.2f} ms")
     if v.invalid_samples:
         lines.append(f"invalid/unknown samples recorded raw: {v.invalid_samples}")
+    lines.append(f"holds         {len(v.holds)}")
+    for h in v.holds[:20]:
+        to = "end" if h["to_s"] is None else f"{h['to_s']:.2f} s"
+        lines.append(f"  {h['agent']} held {h['from_s']:.2f} s to {to}: {h['reason']}")
     for e in v.event_log[:20]:
         lines.append("  " + e)
     lines.append(f"verdict: {'OK - every link held' if v.ok else 'FAILED - a link was lost'}")

@@ -1,6 +1,6 @@
 """The agent's state machine, :class:`AgentCore`: pure (no zenoh, no clocks, no threads).
 
-Every event carries the receiver's monotonic arrival time ``mono_ns`` and the wall-clock
+Every event carries the receiver's monotonic handling time ``mono_ns`` and the wall-clock
 time ``wall_ns`` to stamp outgoing messages with; :class:`agents.agent.runtime.AgentRuntime`
 is the zenoh shell around it (its docstring lists the keys and the threads).
 
@@ -18,16 +18,26 @@ Rules the core implements (documented here once; tests in tests/unit/test_daemon
   avoidance enabled every other agent of the scenario is a collision candidate (the
   simplest correct choice: anybody may come within R_c), so the runtime subscribes the
   ``pose`` of all other agents then, and only of its out-neighbours otherwise.
-- **Staleness** is measured on this process's monotonic clock from the *arrival* of a
-  sample (UAV clocks differ; sender ``t_ns`` is for tracing only): a neighbour pose is
-  stale when, at the arrival of the own sample being stepped, it arrived more than
-  ``stale_s`` earlier. A stale or missing out-neighbour -> HOLD (reason names it);
-  stale collision candidates are left out of the step (their old position is wrong).
-  When fresh data returns the agent resumes by itself.
-- **Own position stale.** When no own sample has arrived for ``stale_s`` (or none ever),
-  the runtime's timer publishes zero ``cmd``s at ``hold_rate_hz`` (10 Hz) so the bridge
-  sees the hold; these timer commands carry ``src_t_ns = 0`` and an empty ``nbr_seq``
-  (they are not control steps; ``replay --verify`` skips them).
+- **Ages include waiting.** Every input (neighbour pose, watcher cmd, own sample) is
+  dated by its *send* time on this process's monotonic clock: the sender's stamp
+  (``Pose.t_ns``, ``VelocityCmd.t_ns``, ``Uwb.t_ns``, ``VehicleState.pos_t_ns`` or
+  ``t_ns``) mapped by :class:`swarm.clock.SenderClocks` (per key, the windowed minimum
+  of handling minus send time: robust to one-way delay, blind to any constant offset
+  between the clocks, never later than the handling). So a sample that waited in a
+  socket, in zenoh's queue or behind a starved thread is as old as it is, not as old
+  as its callback. ``mono_ns`` of an event is when it is handled.
+- **Staleness**: a neighbour pose is stale when, at the handling of the own sample
+  being stepped, it was sent more than ``stale_s`` earlier. A stale or missing
+  out-neighbour -> HOLD (reason names it); stale collision candidates are left out of
+  the step (their old position is wrong). When fresh data returns the agent resumes by
+  itself.
+- **Own sample old.** An own sample sent more than ``stale_s`` before it is handled (it
+  waited) is stepped as a HOLD with reason ``own position <age> s old (waited)`` (the
+  filter still advances; the start gate does not open on it).
+- **Own position stale.** When no own sample has been sent for ``stale_s`` (or none
+  ever arrived), the runtime's timer publishes zero ``cmd``s at ``hold_rate_hz`` (10 Hz)
+  so the bridge sees the hold; these timer commands carry ``src_t_ns = 0`` and an empty
+  ``nbr_seq`` (they are not control steps; ``replay --verify`` skips them).
 - **Idle before start.** Until a ``start`` Control arrives *every* agent, leader and
   followers alike, is idle: the filter runs and poses are published (so neighbours have
   data at start), commands are zero with ``mode = "idle"``. ``mode == "idle"`` in a cmd
@@ -78,6 +88,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from swarm import keys
+from swarm.clock import SenderClocks
 from swarm.messages import AgentStatus, Control, LinkStatus, Pose, Uwb, VehicleState, VelocityCmd
 
 __all__ = [
@@ -174,13 +185,13 @@ class _Nbr:
     pos_m: tuple[float, float]
     vel_mps: tuple[float, float]
     seq: int
-    arrival_mono_ns: int
+    sent_mono_ns: int  # send time on this process's monotonic clock (SenderClocks)
 
 
 @dataclass
 class _Watcher:
     mode: str
-    arrival_mono_ns: int
+    sent_mono_ns: int
 
 
 @dataclass
@@ -196,8 +207,8 @@ class AgentCore:
 
     ``controller`` is an :class:`swarm.control.AgentController` (or anything with its
     ``step`` signature). All times are integers in ns: ``mono_ns`` on this process's
-    monotonic clock (arrival), ``wall_ns`` the epoch clock used to stamp messages, and
-    sample ``t_ns`` on the sender's clock.
+    monotonic clock (when the event is handled), ``wall_ns`` the epoch clock used to
+    stamp messages, and sample ``t_ns`` on the sender's clock.
     """
 
     config: CoreConfig
@@ -217,7 +228,10 @@ class AgentCore:
     _watch: dict[str, _Watcher] = field(default_factory=dict)
     _seq: _Counters = field(default_factory=_Counters)
     _last_t_ns: int | None = None
+    #: send time of the last stepped own sample on the monotonic clock (SenderClocks)
     _last_own_mono_ns: int | None = None
+    #: per input key: its sender's clock mapped onto ours (ages include waiting)
+    _clocks: SenderClocks = field(default_factory=SenderClocks)
     _boot_mono_ns: int | None = None
     _next_hold_mono_ns: int = 0
     _next_status_mono_ns: int = 0
@@ -292,7 +306,7 @@ class AgentCore:
         return None
 
     def on_pose(self, key: str, msg: Pose, mono_ns: int) -> None:
-        """A neighbour's ``Pose`` arrived: remember it with its arrival time."""
+        """A neighbour's ``Pose`` handled at ``mono_ns``: remember it with its send time."""
         sender = self._pose_keys.get(key)
         if sender != msg.agent:
             self.count_invalid(key)
@@ -302,15 +316,17 @@ class AgentCore:
             self.count_invalid(key)
             return
         vx, vy = float(msg.vel_mps[0]), float(msg.vel_mps[1])
-        self._nbrs[sender] = _Nbr((x, y), (vx, vy), int(msg.seq), mono_ns)
+        sent_ns = self._clocks.observe(key, int(msg.t_ns), mono_ns)
+        self._nbrs[sender] = _Nbr((x, y), (vx, vy), int(msg.seq), sent_ns)
 
     def on_watcher_cmd(self, key: str, msg: VelocityCmd, mono_ns: int) -> None:
-        """A watcher's ``VelocityCmd`` arrived: remember its mode and arrival time."""
+        """A watcher's ``VelocityCmd`` handled at ``mono_ns``: its mode and send time."""
         sender = self._watch_keys.get(key)
         if sender != msg.agent:
             self.count_invalid(key)
             return
-        self._watch[sender] = _Watcher(str(msg.mode), mono_ns)
+        self._watch[sender] = _Watcher(str(msg.mode),
+                                       self._clocks.observe(key, int(msg.t_ns), mono_ns))
 
     def _watcher_problems(self, mono_ns: int) -> list[str]:
         out = []
@@ -319,7 +335,7 @@ class AgentCore:
             if last is None:
                 out.append(f"in-neighbour {w} missing")
                 continue
-            age_ns = mono_ns - last.arrival_mono_ns
+            age_ns = mono_ns - last.sent_mono_ns
             if age_ns > self._stale_ns:
                 out.append(f"in-neighbour {w} silent ({age_ns / 1e9:.2f} s)")
             elif last.mode != "track":
@@ -364,7 +380,7 @@ class AgentCore:
         self, key: str, pos_m: Sequence[float], t_ns: int, mono_ns: int, wall_ns: int
     ) -> StepOutput | None:
         """One control step on an own position sample (ENU m, ``t_ns`` on its sender's
-        clock, arrived at ``mono_ns``); None when the sample is dropped."""
+        clock, handled at ``mono_ns``); None when the sample is dropped."""
         x, y, z = float(pos_m[0]), float(pos_m[1]), float(pos_m[2])
         if abs(x) > PLAUSIBLE_POS_M or abs(y) > PLAUSIBLE_POS_M or abs(z) > PLAUSIBLE_POS_M:
             self.count_invalid(key)
@@ -372,7 +388,12 @@ class AgentCore:
         if self._last_t_ns is not None and t_ns <= self._last_t_ns:
             self.count_invalid(key)  # replayed or reordered: the filter needs time to advance
             return None
+        sent_ns = self._clocks.observe(key, int(t_ns), mono_ns)
         nbr_m, nbr_v, nbr_seq, problems = self._fresh_neighbours(mono_ns)
+        own_age_ns = mono_ns - sent_ns
+        if own_age_ns > self._stale_ns:
+            # it waited (a backlog, a starved thread): the vehicle is no longer there
+            problems.insert(0, f"own position {own_age_ns / 1e9:.2f} s old (waited)")
         reason = self._hold_reason(problems, (x, y), nbr_m, mono_ns)
         self._take_origin(t_ns)
         t_ref_s = (t_ns - self.start_t0_ns) / 1e9 if self.start_t0_ns is not None else 0.0
@@ -390,8 +411,8 @@ class AgentCore:
             neighbour_vel_mps=nbr_v,
         )
         self._last_t_ns = t_ns
-        self._last_own_mono_ns = mono_ns
-        self._next_hold_mono_ns = mono_ns + self._stale_ns
+        self._last_own_mono_ns = sent_ns
+        self._next_hold_mono_ns = sent_ns + self._stale_ns
         self._last_z_m = z
         self._last_result = result
         self._steps_since_status += 1
@@ -416,7 +437,7 @@ class AgentCore:
         for j in cfg.subscribed_ids:
             nb = self._nbrs.get(j)
             if nb is not None:
-                age_ns = mono_ns - nb.arrival_mono_ns
+                age_ns = mono_ns - nb.sent_mono_ns
                 if age_ns <= self._stale_ns:
                     nbr_m[j] = nb.pos_m
                     nbr_v[j] = nb.vel_mps
@@ -502,7 +523,7 @@ class AgentCore:
     # ----------------------------------------------------------------- timers
 
     def own_stale(self, mono_ns: int) -> bool:
-        """True when no own sample has arrived within ``stale_s`` (or none at all)."""
+        """True when no own sample has been sent within ``stale_s`` (or none arrived)."""
         last = self._last_own_mono_ns
         return last is None or mono_ns - last > self._stale_ns
 

@@ -321,10 +321,12 @@ class AgentRuntime:
 
     def _handle_now(self, kind: str, key: str, msg: Any) -> None:
         """Hand one event to the core in the calling (zenoh) thread, under the lock."""
-        arrival_ns = time.monotonic_ns()
         with self._lock:
+            # the handling time, after any wait for the lock: the core dates the sample
+            # by its sender's stamp and counts its age up to now
+            handled_ns = time.monotonic_ns()
             if not self._closed and (self._live or kind in self._early_kinds):
-                self._handle(kind, key, msg, arrival_ns)
+                self._handle(kind, key, msg, handled_ns)
 
     # ----------------------------------------------------------------- lock held
 

@@ -1,7 +1,8 @@
 """The agent daemon's pure state machine (agents.agent.core.AgentCore), without zenoh.
 
-Times are injected: ``mono`` is the receiver's monotonic arrival time, sample ``t_ns`` the
-sender's clock (deliberately offset from ``mono`` so that a mix-up shows).
+Times are injected: ``mono`` is the receiver's monotonic handling time, sample ``t_ns`` the
+sender's clock (deliberately offset from ``mono`` so that a mix-up shows; a sample sent
+promptly carries ``T_OFFSET + mono``, the core maps it back with its SenderClocks).
 """
 
 from __future__ import annotations
@@ -43,9 +44,11 @@ def uwb(agent, seq, t_ns, x, y):
     return Uwb(agent=agent, t_ns=t_ns, seq=seq, pos_m=(x, y, 5.0), err_m=0.05)
 
 
-def pose(agent, seq, x, y):
+def pose(agent, seq, x, y, mono=0):
+    """A neighbour's pose sent at ``mono`` (on the receiver's clock)."""
     return Pose(
-        agent=agent, t_ns=T_OFFSET, seq=seq, pos_m=(x, y, 5.0), vel_mps=(0.0, 0.0, 0.0), src_t_ns=1
+        agent=agent, t_ns=T_OFFSET + mono, seq=seq, pos_m=(x, y, 5.0), vel_mps=(0.0, 0.0, 0.0),
+        src_t_ns=1,
     )
 
 
@@ -67,16 +70,17 @@ def own(core, seq, mono, x, y, *, t_ns=None):
     return core.handle("uwb", key(a, "uwb"), uwb(a, seq, t, x, y), mono, T_OFFSET + mono + 7)
 
 
-def watcher_cmd(agent, seq, mode="track"):
-    return VelocityCmd(agent=agent, t_ns=T_OFFSET, seq=seq, vel_mps=(0.0, 0.0, 0.0),
+def watcher_cmd(agent, seq, mode="track", mono=0):
+    """A watcher's cmd sent at ``mono`` (on the receiver's clock)."""
+    return VelocityCmd(agent=agent, t_ns=T_OFFSET + mono, seq=seq, vel_mps=(0.0, 0.0, 0.0),
                        yaw_rate_radps=0.0, mode=mode, reason="", src_t_ns=1)
 
 
 def nbr(core, agent, seq, mono, xy):
     """A neighbour's pose; from a watcher of ``core`` also a tracking cmd (it flies)."""
-    core.handle("pose", key(agent, "pose"), pose(agent, seq, *xy), mono, 0)
+    core.handle("pose", key(agent, "pose"), pose(agent, seq, *xy, mono=mono), mono, 0)
     if agent in core.config.watchers:
-        core.handle("watch", key(agent, "cmd"), watcher_cmd(agent, seq), mono, 0)
+        core.handle("watch", key(agent, "cmd"), watcher_cmd(agent, seq, mono=mono), mono, 0)
 
 
 def feed_all_neighbours(core, scenario, mono, seq=0):
@@ -159,13 +163,109 @@ def test_stale_out_neighbour_holds_then_resumes(scenario):
     assert out.cmd.mode == "track" and out.cmd.nbr_seq["uav3"] == 1
 
 
+def _tracking_uav2(scenario, *, sender_offset_ns=0):
+    """uav2 started and tracking at 0.1 s with every neighbour's pose sent promptly (each
+    sender's stamps ``sender_offset_ns`` off the receiver's clock, past T_OFFSET)."""
+    core = make_core(scenario, "uav2")  # uav2 senses uav3; uav1 watches uav2
+    core.boot(0)
+    core.handle("ctl", CTL, ctl("start"), 0, 0)
+    for k in range(5):  # prompt deliveries: each sender's clock offset is learnt
+        mono = k * 20 * MS
+        for a in scenario.agents:
+            if a.id != "uav2":
+                p = pose(a.id, k, *a.start_pos_m, mono=mono + sender_offset_ns)
+                core.handle("pose", key(a.id, "pose"), p, mono, 0)
+                if a.id in core.config.watchers:
+                    w = watcher_cmd(a.id, k, mono=mono + sender_offset_ns)
+                    core.handle("watch", key(a.id, "cmd"), w, mono, 0)
+        assert own(core, k, mono + 1, 4.5, 1.0).cmd.mode == "track"
+    return core
+
+
+def _deliver(core, scenario, seq, sent, handled, *, late=(), sender_offset_ns=0):
+    """Every neighbour's pose (and watcher cmd) ``seq`` handled at ``handled``; those in
+    ``late`` were sent at ``sent`` (they waited), the others at ``handled``."""
+    for a in scenario.agents:
+        if a.id == core.config.agent_id:
+            continue
+        t = (sent if a.id in late else handled) + sender_offset_ns
+        core.handle("pose", key(a.id, "pose"), pose(a.id, seq, *a.start_pos_m, mono=t),
+                    handled, 0)
+        if a.id in core.config.watchers:
+            core.handle("watch", key(a.id, "cmd"), watcher_cmd(a.id, seq, mono=t), handled, 0)
+
+
+@pytest.mark.parametrize("sender_offset_ns", [0, 5 * 3600 * S, -7 * 3600 * S])
+def test_neighbour_pose_that_waited_in_a_backlog_holds_naming_it(scenario, sender_offset_ns):
+    # a pose sent at 1.0 s that reached the core only at 1.7 s (a starved callback thread)
+    # is 0.7 s old at the step, though it was handled just before it; the senders' clocks
+    # hours off ours change nothing (only the differences between stamps count)
+    core = _tracking_uav2(scenario, sender_offset_ns=sender_offset_ns)
+    _deliver(core, scenario, 10, 1000 * MS, 1700 * MS, late=("uav3",),
+             sender_offset_ns=sender_offset_ns)
+    out = own(core, 10, 1700 * MS + 1, 4.5, 1.0)
+    assert out.cmd.mode == "hold" and out.cmd.vel_mps == (0.0, 0.0, 0.0)
+    assert out.cmd.reason == "neighbour uav3 stale (0.70 s)"
+    assert "uav3" not in out.cmd.nbr_seq
+    # the same pose delivered promptly is fresh
+    core = _tracking_uav2(scenario, sender_offset_ns=sender_offset_ns)
+    _deliver(core, scenario, 10, 1700 * MS, 1700 * MS, sender_offset_ns=sender_offset_ns)
+    out = own(core, 10, 1700 * MS + 1, 4.5, 1.0)
+    assert out.cmd.mode == "track" and out.cmd.nbr_seq["uav3"] == 10
+
+
+def test_watcher_cmd_that_waited_counts_as_silent(scenario):
+    core = _tracking_uav2(scenario)
+    _deliver(core, scenario, 10, 1000 * MS, 1700 * MS, late=("uav1",))
+    out = own(core, 10, 1700 * MS + 1, 4.5, 1.0)
+    assert out.cmd.mode == "hold" and "in-neighbour uav1 silent (0.70 s)" in out.cmd.reason
+
+
+def test_own_sample_that_waited_holds_and_prompt_delivery_resumes(scenario):
+    core = _tracking_uav2(scenario)
+    # the own sample taken at 1.0 s is handled at 1.62 s, the neighbours' poses are prompt
+    _deliver(core, scenario, 10, 0, 1620 * MS)
+    out = own(core, 10, 1620 * MS, 4.5, 1.0, t_ns=T_OFFSET + 1000 * MS)
+    assert out.cmd.mode == "hold" and out.cmd.vel_mps == (0.0, 0.0, 0.0)
+    assert out.cmd.reason == "own position 0.62 s old (waited)"
+    assert out.cmd.src_t_ns == T_OFFSET + 1000 * MS  # a step (replay re-runs it as a hold)
+    assert core.status(1620 * MS + 1, 1).hold_reason == "own position 0.62 s old (waited)"
+    # the backlog drains: the next samples come promptly, and it tracks by itself
+    for k in range(11, 14):
+        mono = 1620 * MS + (k - 10) * 20 * MS
+        _deliver(core, scenario, k, 0, mono)
+        out = own(core, k, mono, 4.5, 1.0)
+    assert out.cmd.mode == "track" and out.cmd.reason == ""
+    assert out.cmd.nbr_seq["uav3"] == 13
+
+
+def test_recovery_after_a_starved_stretch_without_help(scenario):
+    # 2 s of a starved agent: every input handled 0.6-0.9 s after it was sent, then
+    # prompt again; it holds throughout and tracks again with no command from outside
+    core = _tracking_uav2(scenario)
+    modes = []
+    for k in range(10, 30):
+        handled = 200 * MS + k * 100 * MS
+        sent = handled - (600 + 15 * (k % 3)) * MS
+        _deliver(core, scenario, k, sent, handled, late=("uav1", "uav3", "uav4"))
+        out = own(core, k, handled, 4.5, 1.0, t_ns=T_OFFSET + sent)
+        modes.append(out.cmd.mode)
+        assert "old (waited)" in out.cmd.reason and "neighbour uav3 stale" in out.cmd.reason
+    assert set(modes) == {"hold"}
+    for k in range(30, 33):
+        handled = 200 * MS + k * 100 * MS
+        _deliver(core, scenario, k, 0, handled)
+        out = own(core, k, handled, 4.5, 1.0)
+    assert out.cmd.mode == "track"
+
+
 def test_stale_collision_candidate_is_left_out_without_hold(scenario):
     core = make_core(scenario, "uav2")
     core.boot(0)
     core.handle("ctl", CTL, ctl("start"), 0, 0)
     nbr(core, "uav1", 0, 0, (0.0, 0.0))  # collision candidate, will go stale
     # ... whose commands (uav1 senses uav2: a watcher) are fresh
-    core.handle("watch", key("uav1", "cmd"), watcher_cmd("uav1", 1), 550 * MS, 0)
+    core.handle("watch", key("uav1", "cmd"), watcher_cmd("uav1", 1, mono=550 * MS), 550 * MS, 0)
     nbr(core, "uav3", 0, 550 * MS, (9.0, -0.5))
     nbr(core, "uav4", 0, 550 * MS, (13.5, 0.0))
     out = own(core, 0, 600 * MS, 4.5, 1.0)
@@ -237,7 +337,7 @@ def test_leader_reference_time_from_own_samples(scenario):
             core.handle("ctl", CTL, ctl("start"), mono - 1, 0)  # a second start changes nothing
         t = t_base + k * 20 * MS
         p = (13.5, 0.0 + 0.01 * k)
-        core.handle("watch", key("uav3", "cmd"), watcher_cmd("uav3", k), mono - 1, 0)
+        core.handle("watch", key("uav3", "cmd"), watcher_cmd("uav3", k, mono=mono - 1), mono - 1, 0)
         outs.append(own(core, k, mono, *p, t_ns=t))
         exp = ref.step(
             t_ns=t,
@@ -401,21 +501,22 @@ def test_leader_holds_while_its_watcher_holds_is_idle_or_silent(scenario):
     core.handle("ctl", CTL, ctl("start"), 0, 0)
     w = key("uav3", "cmd")
     assert own(core, 0, 10 * MS, 13.5, 0.0).cmd.reason == "in-neighbour uav3 missing"
-    core.handle("watch", w, watcher_cmd("uav3", 0), 15 * MS, 0)
+    core.handle("watch", w, watcher_cmd("uav3", 0, mono=15 * MS), 15 * MS, 0)
     assert own(core, 1, 20 * MS, 13.5, 0.0).cmd.mode == "track"
-    core.handle("watch", w, watcher_cmd("uav3", 1, "hold"), 25 * MS, 0)
+    core.handle("watch", w, watcher_cmd("uav3", 1, "hold", mono=25 * MS), 25 * MS, 0)
     held = own(core, 2, 30 * MS, 13.5, 0.0).cmd
     assert (held.mode, held.reason, held.vel_mps) == ("hold", "in-neighbour uav3 holding",
                                                       (0.0, 0.0, 0.0))
-    core.handle("watch", w, watcher_cmd("uav3", 2, "idle"), 35 * MS, 0)  # restarted, not started
+    # restarted, not started
+    core.handle("watch", w, watcher_cmd("uav3", 2, "idle", mono=35 * MS), 35 * MS, 0)
     assert own(core, 3, 40 * MS, 13.5, 0.0).cmd.reason == "in-neighbour uav3 idle"
-    core.handle("watch", w, watcher_cmd("uav3", 3), 45 * MS, 0)
+    core.handle("watch", w, watcher_cmd("uav3", 3, mono=45 * MS), 45 * MS, 0)
     assert own(core, 4, 50 * MS, 13.5, 0.0).cmd.mode == "track"
     # stale_s (0.5 s) after its last cmd: silent (a dead process)
     out = own(core, 5, 546 * MS, 13.5, 0.0).cmd
     assert out.mode == "hold" and out.reason == "in-neighbour uav3 silent (0.50 s)"
     # a cmd on a watcher key from someone else is counted, not taken
-    core.handle("watch", w, watcher_cmd("uav2", 9), 550 * MS, 0)
+    core.handle("watch", w, watcher_cmd("uav2", 9, mono=550 * MS), 550 * MS, 0)
     assert core.invalid == {w: 1}
     assert own(core, 6, 560 * MS, 13.5, 0.0).cmd.mode == "hold"
 
@@ -444,7 +545,7 @@ def test_restarted_leader_keeps_the_reference_origin_when_its_vehicle_is_armed(s
         if armed is not None:
             core.handle("state", key("uav4", "state"), state("uav4", 0, armed=armed), 1, 0)
         core.handle("ctl", CTL, ctl("start"), 2, 0)
-        core.handle("watch", key("uav3", "cmd"), watcher_cmd("uav3", 0), 3, 0)
+        core.handle("watch", key("uav3", "cmd"), watcher_cmd("uav3", 0, mono=3), 3, 0)
         out = own(core, 0, 10 * MS, 13.5, 0.0, t_ns=t0 + 30 * S).cmd
         assert (core.start_t0_ns, out.ref_t0_ns) == (want, want), armed
         ref = build_controller(scenario, "uav4")

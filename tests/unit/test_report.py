@@ -201,6 +201,32 @@ def test_links_are_judged_from_the_first_track_command_to_the_landing() -> None:
         assert not v.links_held["uav3>uav4"] and v.links_held["uav2>uav3"]
 
 
+def test_holds_are_listed_with_their_reason_and_end() -> None:
+    """Every stretch of hold commands of an agent, with the first reason and when it
+    flew on (None: held to the end), in the JSON and the text."""
+    sc = load_scenario("paper")
+    s = 1_000_000_000
+    waited = "own position 0.62 s old (waited)"
+    meta = {a.id: [(1 * s, "idle", "not started", 0, 0), (2 * s, "track", "", 0, 0)]
+            for a in sc.agents}
+    meta["uav2"] += [(3 * s, "hold", waited, 0, 0), (4 * s, "hold", "other text", 0, 0),
+                     (5 * s, "track", "", 0, 0), (6 * s, "hold", "ctl land", 0, 0)]
+    empty = report.Series(np.zeros(0, np.int64), np.zeros((0, 2)))
+    fd = report.FlightData(
+        path="crafted", scenario=sc, ids=sc.ids, t0_ns=s, poses={a: empty for a in sc.ids},
+        cmds={a: empty for a in sc.ids}, cmd_meta=meta,
+        yaw={a: (np.zeros(0, np.int64), np.zeros(0)) for a in sc.ids}, seqs={},
+        status_modes={}, land_ns=None)
+    v = report.compute_verdict(fd)
+    assert v.as_dict()["holds"] == [
+        {"agent": "uav2", "from_s": 2.0, "to_s": 4.0, "reason": waited},
+        {"agent": "uav2", "from_s": 5.0, "to_s": None, "reason": "ctl land"},
+    ]
+    text = report._text(v)
+    assert "holds         2" in text and f"uav2 held 2.00 s to 4.00 s: {waited}" in text
+    assert "uav2 held 5.00 s to end: ctl land" in text
+
+
 def _write_timed(path: Path, speed: float) -> None:
     """uav1 of paper: a sample every 20 ms of wall time stamped on a clock running ``speed``
     times wall time (the simulated vehicles' clock), its cmd 2 ms (wall) after it."""
