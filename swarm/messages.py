@@ -136,6 +136,9 @@ class Pose(_Base, frozen=True, forbid_unknown_fields=True, kw_only=True):
 
     pos_m: (3,) ENU, m. vel_mps: (3,) ENU, m/s. src_t_ns: ``t_ns`` of the position sample
     (``Uwb`` or ``VehicleState``) this estimate was computed from, for latency tracing.
+    t_ns: when that sample was sent, on the publishing agent's epoch clock (its publish
+    time less the sample's age there), so that an age a receiver counts from it includes
+    every wait upstream.
     """
 
     agent: Id

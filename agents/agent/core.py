@@ -11,9 +11,11 @@ Rules the core implements (documented here once; tests in tests/unit/test_daemon
   time) runs exactly one ``AgentController.step`` with the
   latest fresh neighbour poses, then a ``cmd`` (``src_t_ns`` = the sample's ``t_ns``,
   ``nbr_seq`` = seq of each neighbour pose used) and a ``pose`` (``src_t_ns`` likewise)
-  are published, the ``cmd`` first. A sample whose ``t_ns`` is not newer than the last
-  stepped one (replayed / reordered), whose ``agent`` field is not this agent, or whose
-  position is implausible (``|x| > 1e5 m``) is dropped and counted as invalid on its key.
+  are published, the ``cmd`` first (the ``pose`` stamped with the own sample's send time
+  on this agent's epoch clock: see *Ages include waiting*). A sample whose ``t_ns`` is
+  not newer than the last stepped one (replayed / reordered), whose ``agent`` field is
+  not this agent, or whose position is implausible (``|x| > 1e5 m``) is dropped and
+  counted as invalid on its key.
 - **Neighbours.** The out-neighbours of the sensing graph are required; with collision
   avoidance enabled every other agent of the scenario is a collision candidate (the
   simplest correct choice: anybody may come within R_c), so the runtime subscribes the
@@ -421,7 +423,7 @@ class AgentCore:
         if mode == "idle" and reason:
             out_reason = f"{out_reason}; {reason}"  # say what would hold it once started
         self._last_mode, self._last_reason = mode, out_reason
-        return self._step_output(result, t_ns, z, nbr_seq, wall_ns)
+        return self._step_output(result, t_ns, z, nbr_seq, wall_ns, own_age_ns=own_age_ns)
 
     def _fresh_neighbours(
         self, mono_ns: int
@@ -490,9 +492,13 @@ class AgentCore:
             log.info("reference origin t0_ns=%d (first own sample after start)", t_ns)
 
     def _step_output(
-        self, result: Any, t_ns: int, z_m: float, nbr_seq: dict[str, int], wall_ns: int
+        self, result: Any, t_ns: int, z_m: float, nbr_seq: dict[str, int], wall_ns: int,
+        *, own_age_ns: int,
     ) -> StepOutput:
-        """The ``cmd`` and ``pose`` of the step ``result`` on the own sample ``t_ns``."""
+        """The ``cmd`` and ``pose`` of the step ``result`` on the own sample ``t_ns``, which
+        was ``own_age_ns`` old when handled: the pose is stamped with when that sample was
+        sent (``wall_ns − own_age_ns``), so the ages its receivers count include every
+        wait before it, here too."""
         cfg = self.config
         ux, uy = float(result.cmd_xy_mps[0]), float(result.cmd_xy_mps[1])
         cmd = VelocityCmd(
@@ -511,7 +517,7 @@ class AgentCore:
         fp, fv = result.filtered_xy_m, result.vel_est_xy_mps
         pose = Pose(
             agent=cfg.agent_id,
-            t_ns=wall_ns,
+            t_ns=wall_ns - own_age_ns,
             seq=self._seq.pose,
             pos_m=(float(fp[0]), float(fp[1]), z_m),
             vel_mps=(float(fv[0]), float(fv[1]), 0.0),

@@ -713,6 +713,48 @@ def assert_nothing_lost(path: Path, *, restarted: Mapping[str, int] | None = Non
     return losses
 
 
+def logged_argvs(out_dir: Path) -> list[str]:
+    """The argv line ``$ ...`` each child's log starts with."""
+    out = []
+    for path in sorted((out_dir / "logs").glob("*.log")):
+        first = path.read_text(errors="replace").split("\n", 1)[0]
+        if first.startswith("$ "):
+            out.append(first)
+    return out
+
+
+def no_children_left(out_dir: Path) -> None:
+    """Every child of the run (they carry the run's paths or ports in argv) is gone."""
+    import pytest
+
+    # The children's argv is the first line of each log; match their --connect endpoint.
+    endpoints = set()
+    for line in logged_argvs(out_dir):
+        words = line.split()
+        if "--connect" in words:
+            endpoints.add(words[words.index("--connect") + 1])
+    deadline = time.monotonic() + 5.0
+    while True:
+        alive = []
+        for entry in Path("/proc").iterdir():
+            if not entry.name.isdigit():
+                continue
+            try:
+                cmd = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+                stat = (entry / "stat").read_text()
+            except OSError:
+                continue
+            if stat.split(")")[-1].split()[0] == "Z":
+                continue
+            if "swarm.cli" in cmd and (str(out_dir) in cmd or any(e in cmd for e in endpoints)):
+                alive.append(cmd)
+        if not alive:
+            return
+        if time.monotonic() > deadline:
+            pytest.fail(f"processes left behind: {alive}")
+        time.sleep(0.1)
+
+
 def path_swarm(losses: Mapping[str, Any]) -> str:
     from swarm import keys
 

@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 import pytest
+from _swarm import no_children_left
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
@@ -24,46 +25,6 @@ ROOT = Path(__file__).resolve().parents[2]
 
 def _swarm(*words: str) -> list[str]:
     return [sys.executable, "-m", "swarm.cli", *words]
-
-
-def _logged_argvs(out_dir: Path) -> list[str]:
-    """The argv line ``$ ...`` each child's log starts with."""
-    out = []
-    for path in sorted((out_dir / "logs").glob("*.log")):
-        first = path.read_text(errors="replace").split("\n", 1)[0]
-        if first.startswith("$ "):
-            out.append(first)
-    return out
-
-
-def _no_children_left(out_dir: Path) -> None:
-    """Every child of the run (they carry the run's paths or ports in argv) is gone."""
-    # The children's argv is the first line of each log; match their --connect endpoint.
-    endpoints = set()
-    for line in _logged_argvs(out_dir):
-        words = line.split()
-        if "--connect" in words:
-            endpoints.add(words[words.index("--connect") + 1])
-    deadline = time.monotonic() + 5.0
-    while True:
-        alive = []
-        for entry in Path("/proc").iterdir():
-            if not entry.name.isdigit():
-                continue
-            try:
-                cmd = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-                stat = (entry / "stat").read_text()
-            except OSError:
-                continue
-            if stat.split(")")[-1].split()[0] == "Z":
-                continue
-            if "swarm.cli" in cmd and (str(out_dir) in cmd or any(e in cmd for e in endpoints)):
-                alive.append(cmd)
-        if not alive:
-            return
-        if time.monotonic() > deadline:
-            pytest.fail(f"processes left behind: {alive}")
-        time.sleep(0.1)
 
 
 def _mcap_summary(path: Path) -> dict[str, object]:
@@ -139,7 +100,7 @@ def test_swarm_up_flies_the_paper_scenario_and_the_mcap_says_links_held(tmp_path
         assert {"recorder", "vehicles", "agent-uav1", "bridge-uav4"} <= logs
         assert (out_dir / "report").is_dir() and any((out_dir / "report").iterdir())
     finally:
-        _no_children_left(out_dir)
+        no_children_left(out_dir)
 
 
 @pytest.mark.timeout(150)
@@ -192,4 +153,4 @@ def test_sigint_mid_run_lands_stops_cleanly_and_leaves_a_valid_mcap(tmp_path: Pa
             z = st.local_pos_m[2] if st.local_pos_m is not None else 0.0
             assert (not st.armed) or z < 0.3, st
     finally:
-        _no_children_left(out_dir)
+        no_children_left(out_dir)

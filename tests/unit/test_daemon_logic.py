@@ -229,6 +229,10 @@ def test_own_sample_that_waited_holds_and_prompt_delivery_resumes(scenario):
     assert out.cmd.mode == "hold" and out.cmd.vel_mps == (0.0, 0.0, 0.0)
     assert out.cmd.reason == "own position 0.62 s old (waited)"
     assert out.cmd.src_t_ns == T_OFFSET + 1000 * MS  # a step (replay re-runs it as a hold)
+    # the pose is stamped with when its sample was sent, so its receivers' ages include
+    # the 0.62 s it waited here (the cmd with its publish time)
+    assert out.pose.t_ns == T_OFFSET + 1620 * MS + 7 - 620 * MS
+    assert out.cmd.t_ns == T_OFFSET + 1620 * MS + 7
     assert core.status(1620 * MS + 1, 1).hold_reason == "own position 0.62 s old (waited)"
     # the backlog drains: the next samples come promptly, and it tracks by itself
     for k in range(11, 14):
