@@ -1,14 +1,20 @@
-"""``swarm agent`` (also ``python -m agents.agent``): one agent until SIGINT/SIGTERM."""
+"""``swarm agent`` (also ``python -m agents.agent``): one agent until SIGINT/SIGTERM, or
+with ``--ids`` an agent host: K agents (K :class:`~agents.agent.runtime.AgentRuntime`
+objects) in one process on one shared zenoh session, for simulating a swarm on one
+machine or a ground computer."""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import sys
+import threading
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
-__all__ = ["build_parser", "main"]
+__all__ = ["build_parser", "main", "parse_ids"]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -22,7 +28,11 @@ def build_parser() -> argparse.ArgumentParser:
         description="Per-UAV agent daemon: own position and neighbours' poses in, "
         "FOV velocity commands out.",
     )
-    p.add_argument("--id", required=True, help="this agent's id (as in the scenario)")
+    who = p.add_mutually_exclusive_group(required=True)
+    who.add_argument("--id", help="this agent's id (as in the scenario)")
+    who.add_argument("--ids", metavar="ID,ID,...",
+                     help="an agent host: these agents in one process on one zenoh session "
+                     "(comma-separated ids of the scenario)")
     p.add_argument("--scenario", required=True, help="built-in scenario name or TOML path")
     p.add_argument(
         "--position-source",
@@ -50,24 +60,41 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """``swarm agent``: run one agent until SIGINT/SIGTERM (exit code 0).
+def parse_ids(args: argparse.Namespace) -> list[str]:
+    """The agents of this process: ``--id``, or ``--ids`` split on commas (ValueError
+    naming the flag on an empty or repeated id)."""
+    if args.id is not None:
+        return [args.id]
+    ids = [x.strip() for x in args.ids.split(",")]
+    if any(not x for x in ids):
+        raise ValueError(f"--ids: an empty id in {args.ids!r}")
+    repeated = sorted({x for x in ids if ids.count(x) > 1})
+    if repeated:
+        raise ValueError(f"--ids: repeated id(s) {', '.join(repeated)}")
+    return ids
 
-    Prints ``ready agent <id> swarm <swarm>`` on stdout once every subscription and the
-    liveliness token are declared. Exit codes: 0 clean stop, 1 bus failure or a dead
-    worker, 2 bad arguments or scenario.
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``swarm agent``: run one agent (``--id``) or an agent host (``--ids``) until
+    SIGINT/SIGTERM (exit code 0).
+
+    Prints ``ready agent <id> swarm <swarm>`` on stdout per agent once its subscriptions
+    and liveliness token are declared. In a host, an agent whose worker dies leaves the
+    others flying (its death is logged and the exit code says so at the stop). Exit
+    codes: 0 clean stop, 1 bus failure or a dead worker, 2 bad arguments or scenario.
     """
     from agents.agent.resume import default_state_dir
-    from agents.agent.runtime import AgentRuntime
     from swarm import bus as busmod
     from swarm.config import ConfigError, load_scenario
     from swarm.process import setup_logging, stop_on_signals
 
     args = build_parser().parse_args(argv)
-    setup_logging(args, tag=args.id)
+    setup_logging(args, tag=args.id or f"host-{args.ids.split(',')[0]}")
     try:
+        ids = parse_ids(args)
         scenario = load_scenario(args.scenario, force=args.force)
-        scenario.agent_index(args.id)
+        for agent_id in ids:
+            scenario.agent_index(agent_id)
         if args.stale is not None and not (math.isfinite(args.stale) and args.stale > 0):
             raise ValueError(f"--stale must be a number of seconds > 0, got {args.stale}")
         if not (math.isfinite(args.status_hz) and args.status_hz > 0):
@@ -79,13 +106,52 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
 
     state_dir = None if args.no_resume else (args.state_dir or default_state_dir())
+    kwargs = {"position_source": args.position_source, "stale_s": args.stale,
+              "status_hz": args.status_hz, "state_dir": state_dir}
     with stop_on_signals() as stop:
         try:
-            with AgentRuntime(scenario, args.id, opts, position_source=args.position_source,
-                              stale_s=args.stale, status_hz=args.status_hz,
-                              state_dir=state_dir) as agent:
-                print(f"ready agent {args.id} swarm {scenario.swarm}", flush=True)
-                return agent.run(stop)
+            if args.id is not None:
+                return _run_one(scenario, args.id, opts, kwargs, stop)
+            return _run_host(scenario, ids, opts, kwargs, stop)
         except busmod.BusError as exc:
             print(f"swarm agent: {exc}", file=sys.stderr)
             return 1
+
+
+def _run_one(scenario: Any, agent_id: str, opts: Any, kwargs: dict[str, Any],
+             stop: threading.Event) -> int:
+    """One agent on its own session (the real deployment: one process per UAV)."""
+    from agents.agent.runtime import AgentRuntime
+
+    with AgentRuntime(scenario, agent_id, opts, **kwargs) as agent:
+        print(f"ready agent {agent_id} swarm {scenario.swarm}", flush=True)
+        return agent.run(stop)
+
+
+def _run_host(scenario: Any, ids: list[str], opts: Any, kwargs: dict[str, Any],
+              stop: threading.Event) -> int:
+    """K agents on one session that this host owns: opened in order (each prints its
+    ready line), watched until ``stop``, closed in reverse order before the session.
+    A dead worker is logged once and its agent closed (its final command sent); the
+    others fly on. Returns 1 if any worker died, else 0."""
+    from agents.agent.runtime import AgentRuntime, agent_logger
+    from swarm import bus as busmod
+
+    with contextlib.ExitStack() as stack:
+        bus = stack.enter_context(busmod.Bus.open(opts))
+        agents: list[AgentRuntime] = []
+        for agent_id in ids:
+            agent = stack.enter_context(AgentRuntime(scenario, agent_id, bus=bus, **kwargs))
+            agents.append(agent)
+            print(f"ready agent {agent_id} swarm {scenario.swarm}", flush=True)
+        dead: list[str] = []
+        while not stop.wait(0.5):
+            for agent in agents:
+                if agent.agent_id not in dead and not agent.running:
+                    dead.append(agent.agent_id)
+                    agent_logger(agent.agent_id).error(
+                        "worker thread ended unexpectedly; the host's other agents fly on")
+                    agent.close()
+        if dead:
+            print(f"swarm agent: worker died: {', '.join(dead)}", file=sys.stderr)
+        return 1 if dead else 0

@@ -37,9 +37,16 @@ from swarm import bus as busmod
 from swarm import keys
 from swarm.messages import Control, MessageError, Pose, Uwb, VehicleState, VelocityCmd, decode
 
-__all__ = ["GATE_PERIOD_NS", "STATUS_GRACE_NS", "AgentRuntime"]
+__all__ = ["GATE_PERIOD_NS", "STATUS_GRACE_NS", "AgentRuntime", "agent_logger"]
 
 log = logging.getLogger("swarm.agent")
+
+
+def agent_logger(agent_id: str) -> logging.Logger:
+    """The logger of one agent, ``swarm.agent.<id>``: several agents in one host process
+    share its log stream, and setup_logging's tag is per process, so each line names its
+    agent through the logger's name."""
+    return log.getChild(agent_id)
 
 #: How late the timer thread lets the status be before it sends it itself, ns: while
 #: own samples arrive (50 Hz) the step after the due time sends it.
@@ -55,14 +62,15 @@ WORKER_JOIN_S = 1.5
 class _RateLimitedLog:
     """Log at most once a second per key (bad input must not flood the log)."""
 
-    def __init__(self) -> None:
+    def __init__(self, logger: logging.Logger) -> None:
         self._last: dict[str, float] = {}
+        self._log = logger
 
     def warning(self, key: str, text: str, *args: Any) -> None:
         now = time.monotonic()
         if now - self._last.get(key, -1e9) >= 1.0:
             self._last[key] = now
-            log.warning(text, *args)
+            self._log.warning(text, *args)
 
 
 class AgentRuntime:
@@ -78,7 +86,11 @@ class AgentRuntime:
     :meth:`close` has the worker send a final zero ``cmd`` (reason ``shutdown``) and a
     status, undeclares everything, closes the session and, on a clean stop, removes the
     resume file. There is no module-level state: several runtimes (agents) may run in
-    one process, each with its own session, threads and lock.
+    one process, each with its own threads and lock, and each with its own session or
+    all on one shared :class:`swarm.bus.Bus` (``bus=``, an agent host: ``swarm agent
+    --ids``). A shared bus is the host's: the runtime neither opens nor closes it and
+    undeclares only its own publishers, subscriptions and token. Each runtime logs as
+    ``swarm.agent.<id>`` (:func:`agent_logger`).
 
     **Threads.**
 
@@ -125,15 +137,22 @@ class AgentRuntime:
         self,
         scenario: Any,
         agent_id: str,
-        bus_options: Any,
+        bus_options: Any = None,
         *,
+        bus: Any = None,
         position_source: str = "uwb",
         stale_s: float | None = None,
         status_hz: float = 5.0,
         state_dir: Path | None = None,
     ) -> None:
-        """Derive the agent from ``scenario`` (nothing opened yet). ``state_dir``: where
-        the :class:`ResumeFile` lives (None: no resume across restarts)."""
+        """Derive the agent from ``scenario`` (nothing opened yet). ``bus_options``: the
+        :class:`swarm.bus.BusOptions` of the runtime's own session; or ``bus``: an open
+        :class:`swarm.bus.Bus` shared with other runtimes, left open by :meth:`close`
+        (exactly one of the two). ``state_dir``: where the :class:`ResumeFile` lives
+        (None: no resume across restarts)."""
+        if (bus is None) == (bus_options is None):
+            raise ValueError(f"agent {agent_id}: give bus_options or a shared bus, not "
+                             f"{'both' if bus is not None else 'neither'}")
         cfg = core_config(scenario, agent_id, position_source=position_source,
                           stale_s=stale_s, status_hz=status_hz)
         self.config = cfg
@@ -143,7 +162,8 @@ class AgentRuntime:
         self._resume = ResumeFile(state_dir, cfg.swarm, agent_id) if state_dir is not None else None
         if self._resume is not None:
             self._core.resume_t0_ns = self._resume.load(time.time_ns())
-        self._errors = _RateLimitedLog()
+        self.log = agent_logger(agent_id)
+        self._errors = _RateLimitedLog(self.log)
         self._lock = threading.Lock()
         self._inbox: queue.SimpleQueue[tuple[str, str, Any, int]] = queue.SimpleQueue()
         self._pending: collections.deque[tuple[str, str, Any, int]] = collections.deque()
@@ -161,7 +181,12 @@ class AgentRuntime:
         self._own_state_key = keys.agent_key(cfg.swarm, agent_id, "state")
         self._state_agents = {keys.agent_key(cfg.swarm, j, "state"): j
                               for j in (self._gate.candidates if self._gate else ())}
+        self._shared_bus = bus
+        # the keys of this agent's typed subscriptions (its share of a shared bus's counts)
+        self._typed_keys = {keys.ctl_key(cfg.swarm), self._own_state_key,
+                            keys.agent_key(cfg.swarm, agent_id, "uwb"), *self._state_agents}
         self._bus: Any = None
+        self._pubs: list[Any] = []
         self._subs: list[Any] = []
         self._gated: dict[str, Any] = {}
         self._token: Any = None
@@ -194,7 +219,8 @@ class AgentRuntime:
     def _open(self) -> None:
         cfg, sw = self.config, self.config.swarm
         self._core.boot(time.monotonic_ns())
-        bus = self._bus = busmod.Bus.open(self._bus_options)
+        bus = self._bus = (self._shared_bus if self._shared_bus is not None
+                           else busmod.Bus.open(self._bus_options))
         # cmd and pose are reliable (the bridge and replay must get every one) and express
         # (sent at once, not batched: small messages at 50 Hz where latency matters);
         # status is latest-wins and may drop under congestion.
@@ -204,6 +230,7 @@ class AgentRuntime:
                                        reliable=True, express=True)
         self._pub_status = bus.publisher(keys.agent_key(sw, self.agent_id, "status"),
                                          reliable=False)
+        self._pubs = [self._pub_cmd, self._pub_pose, self._pub_status]
         subs = self._subs
         subs.append(bus.subscribe(keys.ctl_key(sw), Control, self.on_ctl))
         if self._gate is None:
@@ -229,7 +256,7 @@ class AgentRuntime:
         # The first pose and cmd of a (re)started agent must not fall into the gap while
         # gossip moves its routes from a brokering peer to direct links.
         if not bus.wait_settled(quiet_s=0.3, timeout_s=3.0):
-            log.warning("zenoh links still changing after 3 s; publishing anyway")
+            self.log.warning("zenoh links still changing after 3 s; publishing anyway")
         with self._lock:
             self._live = True
         self._token = bus.liveliness_token(keys.alive_key(sw, self.agent_id))
@@ -244,7 +271,7 @@ class AgentRuntime:
             raise RuntimeError(f"agent {self.agent_id}: run() before open()")
         while not stop.wait(0.5):
             if not thread.is_alive():
-                log.error("worker thread ended unexpectedly")
+                self.log.error("worker thread ended unexpectedly")
                 return 1
         return 0
 
@@ -254,8 +281,9 @@ class AgentRuntime:
         return self._thread is not None and self._thread.is_alive()
 
     def close(self) -> None:
-        """The final zero ``cmd`` and status, every subscription and the token undeclared,
-        the session closed, the resume file removed on a clean stop. Idempotent."""
+        """The final zero ``cmd`` and status, every publisher, subscription and the token
+        undeclared, the own session closed (a shared one is left to its host), the resume
+        file removed on a clean stop. Idempotent."""
         if self._shut:
             return
         self._shut = True
@@ -266,11 +294,11 @@ class AgentRuntime:
             thread.join(timeout=WORKER_JOIN_S)
         # Bus.undeclare already ignores what zenoh raises for an entity gone with its
         # session, so nothing is caught here.
-        for handle in [*self._subs, *self._gated.values(), self._token]:
+        for handle in [*self._subs, *self._gated.values(), self._token, *self._pubs]:
             if handle is not None:
                 handle.undeclare()
-        self._subs, self._gated, self._token = [], {}, None
-        if self._bus is not None:
+        self._subs, self._gated, self._token, self._pubs = [], {}, None, []
+        if self._bus is not None and self._shared_bus is None:
             self._bus.close()
         if (self._resume is not None and thread is not None and not crashed
                 and not thread.is_alive()):
@@ -357,7 +385,15 @@ class AgentRuntime:
 
     def _publish_status(self) -> None:
         self._pub_status.put(self._core.status(time.monotonic_ns(), time.time_ns(),
-                                               self._bus.invalid_counts()))
+                                               self._invalid_counts()))
+
+    def _invalid_counts(self) -> dict[str, int]:
+        """The bus's invalid payloads per key; of a shared bus only those on this agent's
+        keys (the typed subscriptions of other agents on the same session are theirs)."""
+        counts = self._bus.invalid_counts()
+        if self._shared_bus is None:
+            return counts
+        return {k: n for k, n in counts.items() if k in self._typed_keys}
 
     def _apply_inbox(self, upto_ns: int) -> None:
         """Apply the inbox's poses and watchers' commands that arrived by ``upto_ns``."""
@@ -426,11 +462,11 @@ class AgentRuntime:
             self._closed = True
             try:
                 cmd, status = self._core.final(mono(), time.time_ns(),
-                                               self._bus.invalid_counts())
+                                               self._invalid_counts())
                 self._pub_cmd.put(cmd)
                 self._pub_status.put(status)
             except Exception as exc:
-                log.error("final command failed: %r", exc)
+                self.log.error("final command failed: %r", exc)
 
     def _regate(self, now_ns: int) -> None:
         """Follow the collision gate: decide under the lock, (un)declare without it (see

@@ -13,6 +13,10 @@ on it (one agent and one bridge process per UAV, simulated vehicles, recorder) a
   ``/proc/<pid>/stat`` of the launcher's children: % of one core per process (mean over
   the processes of that type) and the type's total, plus the machine's load.
 
+``--pack K|auto`` is ``swarm up``'s (agents per host process); ``cpu_per_uav_pct`` is
+the flight window's total CPU (every process, % of one core) divided by the number of
+UAVs. ``--json`` prints only the JSON object of each size (one line each).
+
 A size passes when every link held and the pipeline latency p99 over the flight (from
 ``start`` to ``land``; the whole run's figure, start-up included, is printed beside it)
 is <= 10 ms.
@@ -212,7 +216,8 @@ def run_up(up_args: Sequence[str], *, sampler_for: Callable[[int], Any], timeout
 
 
 def run_one(n: int, duration_s: float, out_root: Path, up_args: Sequence[str] = (), *,
-            layout: str = "grid", spacing_m: float | None = None) -> dict[str, Any]:
+            layout: str = "grid", spacing_m: float | None = None,
+            pack: str = "1") -> dict[str, Any]:
     out_root.mkdir(parents=True, exist_ok=True)
     scenario = out_root / f"swarm{n}-{layout}.toml"
     spacing = ["--spacing", repr(spacing_m)] if spacing_m is not None else []
@@ -220,10 +225,14 @@ def run_one(n: int, duration_s: float, out_root: Path, up_args: Sequence[str] = 
                     "--layout", layout, *spacing, "--out", str(scenario)],
                    check=True, capture_output=True, timeout=120)
     run_dir = out_root / f"run{n}-{layout}"
-    run = run_up([str(scenario), "--duration", str(duration_s), "--out", str(run_dir), *up_args],
+    pack_args = ["--pack", pack] if pack != "1" else []
+    run = run_up([str(scenario), "--duration", str(duration_s), "--out", str(run_dir),
+                  *pack_args, *up_args],
                  sampler_for=CpuSampler, timeout_s=600 + 20 * n, name="scale-bench")
+    cpu = run.sampler.result
     result: dict[str, Any] = {"agents": n, "layout": layout, "exit_code": run.exit_code,
-                              "wall_s": run.wall_s, "cpu": run.sampler.result}
+                              "wall_s": run.wall_s, "cpu": cpu, "pack": pack,
+                              "cpu_per_uav_pct": (cpu["total_pct"] / n if cpu else None)}
     last = run.last
     if last is None:
         result["error"] = run.console[-2000:]
@@ -257,7 +266,8 @@ def _line(r: dict[str, Any]) -> str:
             f"flight p50/p99/max={fl.get('p50', nan):.2f}/{fl.get('p99', nan):.2f}/"
             f"{fl.get('max', nan):.1f} ms (whole run p99 {pipe.get('p99', nan):.1f})  "
             f"hold/stale={ev.get('hold')}/{ev.get('stale')}  "
-            f"cpu[{cpu}] total {(r.get('cpu') or {}).get('total_pct', nan):.0f}%  "
+            f"cpu[{cpu}] total {(r.get('cpu') or {}).get('total_pct', nan):.0f}% "
+            f"({r.get('cpu_per_uav_pct') or nan:.1f}%/UAV, pack {r.get('pack')})  "
             f"load {(r.get('cpu') or {}).get('load1', nan):.1f}  wall {r['wall_s']:.0f} s")
 
 
@@ -269,14 +279,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--layout", choices=("grid", "line"), default="grid",
                    help="swarm scenario new --layout (default grid)")
     p.add_argument("--spacing", type=float, default=None, help="swarm scenario new --spacing, m")
+    p.add_argument("--pack", default="1", metavar="K|auto",
+                   help="swarm up --pack: agents per host process (default 1)")
+    p.add_argument("--json", action="store_true",
+                   help="print only one JSON object per size (no figure line)")
     p.add_argument("--up-arg", action="append", default=[], metavar="ARG",
                    help="extra argument for swarm up (repeatable), e.g. --up-arg=--router")
     ns = p.parse_args(argv)
     sizes = [int(x) for x in ns.agents.split(",") if x.strip()]
     for n in sizes:
         r = run_one(n, ns.duration, Path(ns.out), ns.up_arg, layout=ns.layout,
-                    spacing_m=ns.spacing)
-        print(_line(r), flush=True)
+                    spacing_m=ns.spacing, pack=ns.pack)
+        if not ns.json:
+            print(_line(r), flush=True)
         print(json.dumps(r), flush=True)
     return 0
 

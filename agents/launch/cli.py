@@ -10,7 +10,14 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from agents.launch.plan import AUTOPILOTS, ROUTER_MIN_UAVS, UpConfig
+from agents.launch.plan import (
+    AUTOPILOTS,
+    PACK_HOSTS_PER_CORE,
+    PACK_SINGLE_MAX_UAVS,
+    ROUTER_MIN_UAVS,
+    UpConfig,
+    auto_pack,
+)
 from agents.launch.run import Launch
 
 if TYPE_CHECKING:
@@ -78,6 +85,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--start-gate-timeout", type=float, default=60.0,
                    help="bound on waiting after take-off until every agent's yaw is within "
                         "tolerance and its targets inside s~, s (default 60)")
+    p.add_argument("--pack", default="1", metavar="K|auto",
+                   help="agents per agent host process, sharing one zenoh session (default 1: "
+                   "one process per agent, as on real UAVs; auto: 1 up to "
+                   f"{PACK_SINGLE_MAX_UAVS} UAVs, else about {PACK_HOSTS_PER_CORE} hosts "
+                   "per core)")
     from logs.foxglove_live import add_foxglove_arguments
 
     add_foxglove_arguments(p, control=True)
@@ -101,6 +113,10 @@ def config_from_args(ns: argparse.Namespace) -> UpConfig:
     mavlink = _parse_mavlink(ns.mavlink, scenario.ids)
     router = ns.router or (not ns.mesh and len(scenario.ids) >= ROUTER_MIN_UAVS)
     sitl_binary, sitl_defaults = _sitl_args(ns, scenario, mavlink)
+    pack = _pack_arg(ns.pack, len(scenario.ids))
+    if pack > 1 and ns.secure:
+        raise ValueError("--pack > 1 and --secure exclude each other (an agent host would "
+                         "need every one of its agents' identities)")
     from logs.foxglove_live import check_foxglove_arguments
 
     check_foxglove_arguments(ns)
@@ -113,7 +129,20 @@ def config_from_args(ns: argparse.Namespace) -> UpConfig:
                     secure=ns.secure, json=ns.json, start_timeout_s=ns.start_timeout,
                     start_gate_timeout_s=ns.start_gate_timeout,
                     foxglove=ns.foxglove, allow_control=ns.allow_control,
-                    foxglove_backlog=ns.foxglove_backlog)
+                    foxglove_backlog=ns.foxglove_backlog, pack=pack)
+
+
+def _pack_arg(text: str, n_uavs: int) -> int:
+    """``--pack``: a whole number >= 1 or ``auto`` (:func:`agents.launch.plan.auto_pack`)."""
+    if text == "auto":
+        return auto_pack(n_uavs, os.cpu_count())
+    try:
+        k = int(text)
+    except ValueError:
+        k = 0
+    if k < 1:
+        raise ValueError(f"--pack must be a whole number >= 1 or 'auto', got {text!r}")
+    return k
 
 
 def _sitl_args(ns: argparse.Namespace, scenario: Scenario,

@@ -12,6 +12,7 @@ that they keep their meaning in simulated time.
 from __future__ import annotations
 
 import datetime as dt
+import math
 import random
 import socket
 from collections.abc import Callable
@@ -26,8 +27,18 @@ if TYPE_CHECKING:
     from bridges.sitl import InstanceLease, SitlSpec
     from swarm.config import Scenario
 
-__all__ = ["LaunchError", "Planner", "RunPaths", "UpConfig", "free_tcp_port", "free_udp_base",
-           "vehicle_tick_hz"]
+__all__ = [
+    "PACK_HOSTS_PER_CORE",
+    "PACK_SINGLE_MAX_UAVS",
+    "LaunchError",
+    "Planner",
+    "RunPaths",
+    "UpConfig",
+    "auto_pack",
+    "free_tcp_port",
+    "free_udp_base",
+    "vehicle_tick_hz",
+]
 
 #: The MAVLink bridge's defaults (its --cmd-timeout, --failsafe-timeout, --rate), scaled
 #: by --speed because the bridge measures them on the wall clock.
@@ -62,6 +73,22 @@ ROUTER_MIN_UAVS: Final[int] = 8
 #: Vehicle back-ends of ``--autopilot``: ``sim`` (``swarm vehicles``) and the real
 #: ArduCopter firmware in SITL (room is left for PX4's SIH).
 AUTOPILOTS: Final[tuple[str, ...]] = ("sim", "arducopter-sitl")
+#: ``--pack auto`` keeps one agent per process up to this many UAVs (the real deployment's
+#: shape, and at 8 UAVs the machine has room for it).
+PACK_SINGLE_MAX_UAVS: Final[int] = 8
+#: ``--pack auto`` above PACK_SINGLE_MAX_UAVS: this many agent host processes per core,
+#: so that the hosts' GILs still let both cores work while zenoh's per-process costs
+#: (sessions, routes, cold caches per delivered sample) are paid once per host.
+PACK_HOSTS_PER_CORE: Final[int] = 2
+
+
+def auto_pack(n_uavs: int, cores: int | None) -> int:
+    """``--pack auto``: agents per host process for a swarm of ``n_uavs`` on ``cores``
+    cores (``os.cpu_count()``; None counts as 1): 1 up to :data:`PACK_SINGLE_MAX_UAVS`
+    UAVs, else ceil(n / (PACK_HOSTS_PER_CORE * cores)), i.e. about two hosts per core."""
+    if n_uavs <= PACK_SINGLE_MAX_UAVS:
+        return 1
+    return max(1, math.ceil(n_uavs / (PACK_HOSTS_PER_CORE * max(1, cores or 1))))
 
 
 def vehicle_tick_hz(speed: float) -> float:
@@ -83,7 +110,8 @@ class UpConfig:
     simulation, ``mavlink`` for external vehicles and SITL). autopilot: one of
     :data:`AUTOPILOTS`; for ``arducopter-sitl`` the resolved binary, the defaults file
     (None: SITL's own) and the home heading of every UAV (compass deg; None: each UAV's
-    scenario yaw).
+    scenario yaw). pack: agents per agent host process (1: one ``swarm agent --id`` per
+    UAV; K > 1: ``swarm agent --ids`` with K ids each, sharing one zenoh session).
     """
 
     scenario: str = "paper"
@@ -109,6 +137,7 @@ class UpConfig:
     foxglove: str | None = None  # [HOST:]PORT of a live Foxglove server (swarm foxglove serve)
     allow_control: bool = False
     foxglove_backlog: int = 1024
+    pack: int = 1
 
 
 @dataclass(frozen=True)
@@ -203,9 +232,10 @@ class Planner:
         return args
 
     def _proc(self, name: str, group: str, argv: list[str], *, token: str | None = None,
-              ready: Callable[[str], bool] | None = None, cwd: Path | None = None) -> Proc:
+              ready: Callable[[str], bool] | None = None, cwd: Path | None = None,
+              tokens: tuple[str, ...] = (), members: tuple[str, ...] = ()) -> Proc:
         return Proc(Child(name, argv, self.paths.logs_dir / f"{name}.log", cwd=cwd), group,
-                    token, ready)
+                    token, ready, tokens, members)
 
     def router(self, endpoint: str) -> Proc:
         """The zenoh router listening on ``endpoint`` (with --router)."""
@@ -306,6 +336,8 @@ class Planner:
         # to keep their meaning in simulated time (x speed faster data).
         x = self.cfg.speed
         agent_speed = ["--stale", repr(self.scenario.safety.stale_s / x)] if x != 1.0 else []
+        if self.cfg.pack > 1:
+            return self._agent_hosts(endpoint, agent_speed)
         return [self._proc(
             f"agent-{agent}", "agent",
             swarm_argv("agent", "--id", agent, "--scenario", self.cfg.scenario,
@@ -314,6 +346,27 @@ class Planner:
                        *self.bus_args(endpoint, agent)),
             token=keys.alive_key(self.scenario.swarm, agent), ready=ready_word)
             for agent in self.ids]
+
+    def _agent_hosts(self, endpoint: str, agent_speed: list[str]) -> list[Proc]:
+        """``--pack K``: the agents K at a time in ``swarm agent --ids`` host processes,
+        named ``agents-<first id>``; each waits for its K liveliness tokens and names its
+        agents (``agent-<id>``) as its members, so that a dead host reports them."""
+        from swarm import keys
+
+        k, sw = self.cfg.pack, self.scenario.swarm
+        procs = []
+        for i in range(0, len(self.ids), k):
+            group = list(self.ids[i:i + k])
+            procs.append(self._proc(
+                f"agents-{group[0]}", "agent",
+                swarm_argv("agent", "--ids", ",".join(group), "--scenario", self.cfg.scenario,
+                           "--position-source", self.position_source, *agent_speed,
+                           "--state-dir", str(self.paths.out_dir / "state"),
+                           *self.bus_args(endpoint, "agents")),
+                token=keys.alive_key(sw, group[0]), ready=ready_word,
+                tokens=tuple(keys.alive_key(sw, a) for a in group[1:]),
+                members=tuple(f"agent-{a}" for a in group)))
+        return procs
 
     def bridge_rates(self) -> list[str]:
         """The bridges' rate and timeout flags for this swarm's size, speed and position

@@ -182,6 +182,14 @@ class Proc:
     group: str  # "router" | "recorder" | "foxglove" | "vehicles" | "sitl" | "agent" | "bridge"
     token: str | None = None  # liveliness key it declares, if any
     ready: Callable[[str], bool] | None = None  # 'ready' log-line predicate, if any
+    tokens: tuple[str, ...] = ()  # a host's further liveliness keys (its other agents)
+    #: a host process's members, as standalone processes would be named (``agent-uav1``):
+    #: when the host dies they are what died
+    members: tuple[str, ...] = ()
+
+    def all_tokens(self) -> list[str]:
+        """Every liveliness key it declares once up."""
+        return [t for t in (self.token, *self.tokens) if t is not None]
 
 
 class StopSignals:
@@ -278,15 +286,16 @@ class Supervisor:
             for p in pending:
                 if not p.child.running():
                     raise p.child.failure("exited during start-up")
-                ok = (p.token is None or p.token in alive) and (
+                ok = all(t in alive for t in p.all_tokens()) and (
                     p.ready is None or p.child.has_line(p.ready))
                 if not ok:
                     still.append(p)
             pending = still
             if pending and time.monotonic() > deadline:
                 p = pending[0]
-                what = (f"declared no liveliness token {p.token}" if p.token and
-                        p.token not in alive else "printed no 'ready' line")
+                absent = [t for t in p.all_tokens() if t not in alive]
+                what = (f"declared no liveliness token {', '.join(absent)}" if absent
+                        else "printed no 'ready' line")
                 others = ", ".join(q.child.name for q in pending[1:])
                 extra = f" (also not up: {others})" if others else ""
                 raise p.child.failure(f"{what} within {timeout_s:.0f} s{extra}")
@@ -307,9 +316,15 @@ class Supervisor:
                 name = p.child.name
                 if name not in self.dead_in_flight:
                     self.dead_in_flight.add(name)
+                    # a host's members died with it: each counts as dead (as alone)
+                    self.dead_in_flight.update(p.members)
                     what = ("its agent holds, its autopilot holds position on its own timeout"
                             if p.group == "bridge" else
                             "its bridge holds, then lands it; the agents sensing it hold")
+                    if p.members:
+                        what = (f"{len(p.members)} died with it: {', '.join(p.members)}; "
+                                "their bridges hold, then land them; the agents sensing "
+                                "them hold")
                     news.append((name, f"{name} exited in flight (code "
                                        f"{p.child.proc.returncode}); {what}"))
                 continue

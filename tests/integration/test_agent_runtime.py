@@ -101,14 +101,20 @@ def _publish(pubs: dict[str, Any], seconds: float, agents: tuple[str, ...],
             pubs[a].put(Uwb(agent=a, t_ns=t_ns, seq=len(sent[a]), pos_m=pos, err_m=0.03))
 
 
+@pytest.mark.parametrize("shared", [False, True], ids=["own-sessions", "shared-session"])
 def test_two_runtimes_in_one_process_and_closing_one_leaves_the_other(
-        ground: tuple[Bus, Seen], zenoh_endpoint: str) -> None:
+        ground: tuple[Bus, Seen], zenoh_endpoint: str, shared: bool) -> None:
+    """Each runtime on its own session, or both on one shared Bus (an agent host): then
+    closing uav4 undeclares only uav4's entities and leaves the session open."""
     bus, seen = ground
     opts = BusOptions(connect=(zenoh_endpoint,))
     rng = np.random.default_rng(3)
     sent: dict[str, set[int]] = {a: set() for a in IDS}
     with contextlib.ExitStack() as stack:
-        rt = {a: stack.enter_context(AgentRuntime(SCENARIO, a, opts)) for a in IDS}
+        host = stack.enter_context(Bus.open(opts)) if shared else None
+        rt = {a: stack.enter_context(AgentRuntime(SCENARIO, a, bus=host) if shared
+                                     else AgentRuntime(SCENARIO, a, opts)) for a in IDS}
+        n_entities = len(host._entities) if host is not None else 0
         pubs = {a: bus.publisher(keys.agent_key(SW, a, "uwb"), reliable=True) for a in IDS}
         for a, pub in pubs.items():
             assert pub.wait_for_subscribers(WAIT_S), f"{a} did not subscribe its uwb"
@@ -129,6 +135,8 @@ def test_two_runtimes_in_one_process_and_closing_one_leaves_the_other(
 
         rt["uav4"].close()
         assert not rt["uav4"].running and rt["uav3"].running
+        if host is not None:  # uav4's own publishers, subscriptions and token are gone
+            assert not host.closed and 0 < len(host._entities) < n_entities
         with seen.cond:
             final = seen.cmds["uav4"][-1]
             n_uav4 = len(seen.cmds["uav4"])
@@ -148,7 +156,18 @@ def test_two_runtimes_in_one_process_and_closing_one_leaves_the_other(
         assert seen.alive.get("uav3") is True and rt["uav3"].running
         with seen.cond:
             assert len(seen.cmds["uav4"]) == n_uav4  # nothing after the final command
+        rt["uav3"].close()
+        if host is not None:  # the host's session outlives its runtimes, empty
+            assert not host.closed and host._entities == []
     assert not rt["uav3"].running
+    assert host is None or host.closed
+
+
+def test_a_runtime_takes_bus_options_or_a_shared_bus_not_both() -> None:
+    with pytest.raises(ValueError, match="uav3: give bus_options or a shared bus, not neither"):
+        AgentRuntime(SCENARIO, "uav3")
+    with pytest.raises(ValueError, match="not both"):
+        AgentRuntime(SCENARIO, "uav3", BusOptions(), bus=object())
 
 
 def test_a_runtime_that_cannot_open_raises_bus_error_and_holds_nothing(

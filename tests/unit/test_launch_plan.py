@@ -36,3 +36,76 @@ def test_vehicle_tick_keeps_10_ms_of_simulated_time_up_to_the_cap() -> None:
     assert vehicle_tick_hz(4.0) == 400.0
     assert vehicle_tick_hz(0.5) == 50.0
     assert vehicle_tick_hz(20.0) == VEHICLE_TICK_MAX_HZ
+
+
+def _agent_procs(scenario: str, tmp_path, **cfg):
+    import io
+
+    from agents.launch import UpConfig
+    from agents.launch.run import Launch
+
+    launch = Launch(UpConfig(scenario=scenario, out_dir=tmp_path / "run", **cfg), out=io.StringIO())
+    launch.plan("tcp/127.0.0.1:7447")
+    return [p for p in launch.procs if p.group == "agent"]
+
+
+def _agent_argv_tail(tmp_path, ids_flag: list[str]) -> list[str]:
+    return ["agent", *ids_flag, "--scenario", "paper", "--position-source", "uwb",
+            "--state-dir", str(tmp_path / "run" / "state"),
+            "--connect", "tcp/127.0.0.1:7447", "--no-multicast"]
+
+
+def test_pack_1_is_one_agent_process_per_uav_as_before(tmp_path) -> None:
+    procs = _agent_procs("paper", tmp_path)
+    assert [p.child.name for p in procs] == ["agent-uav1", "agent-uav2", "agent-uav3", "agent-uav4"]
+    for p, agent in zip(procs, ["uav1", "uav2", "uav3", "uav4"], strict=True):
+        assert p.child.argv[-len(_agent_argv_tail(tmp_path, [])) - 2:] == \
+            _agent_argv_tail(tmp_path, ["--id", agent])
+        assert (p.token, p.tokens, p.members) == (f"swarm/paper/{agent}/alive", (), ())
+
+
+def test_pack_2_puts_two_agents_in_each_host_process(tmp_path) -> None:
+    procs = _agent_procs("paper", tmp_path, pack=2)
+    assert [p.child.name for p in procs] == ["agents-uav1", "agents-uav3"]
+    for p, (a, b) in zip(procs, [("uav1", "uav2"), ("uav3", "uav4")], strict=True):
+        n = len(_agent_argv_tail(tmp_path, [])) + 2
+        assert p.child.argv[-n:] == _agent_argv_tail(tmp_path, ["--ids", f"{a},{b}"])
+        assert p.all_tokens() == [f"swarm/paper/{a}/alive", f"swarm/paper/{b}/alive"]
+        assert p.members == (f"agent-{a}", f"agent-{b}")
+    # a remainder makes a smaller last host
+    assert [p.child.name for p in _agent_procs("paper", tmp_path, pack=3)] == \
+        ["agents-uav1", "agents-uav4"]
+
+
+def test_pack_auto_rule_and_flag() -> None:
+    import pytest
+
+    from agents.launch.cli import _pack_arg
+    from agents.launch.plan import auto_pack
+
+    assert [auto_pack(n, 2) for n in (1, 4, 8, 9, 16, 32, 64)] == [1, 1, 1, 3, 4, 8, 16]
+    assert auto_pack(64, 8) == 4 and auto_pack(16, None) == 8
+    assert _pack_arg("2", 4) == 2 and _pack_arg("auto", 4) == 1
+    for bad in ("0", "-1", "two", "1.5"):
+        with pytest.raises(ValueError, match="--pack"):
+            _pack_arg(bad, 4)
+
+
+def test_a_dead_host_reports_its_agents_dead(tmp_path) -> None:
+    import sys
+
+    from agents.launch.supervisor import Child, Proc, Supervisor
+
+    sup = Supervisor(tmp_path)
+    child = Child("agents-uav1", [sys.executable, "-c", "raise SystemExit(3)"],
+                  tmp_path / "agents-uav1.log")
+    sup.add([Proc(child, "agent", members=("agent-uav1", "agent-uav2"))])
+    child.start()
+    child.proc.wait(timeout=10)
+    try:
+        news = sup.check_children(flying=True)
+    finally:
+        child.close()
+    assert sup.dead_in_flight == {"agents-uav1", "agent-uav1", "agent-uav2"}
+    assert len(news) == 1 and "agent-uav1, agent-uav2" in news[0][1] and "code 3" in news[0][1]
+    assert sup.check_children(flying=True) == []  # once
