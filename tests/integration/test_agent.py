@@ -50,24 +50,31 @@ TRAJ = simulate(SCENARIO, duration_s=20.0)  # (T, n, 2) true positions at 50 Hz
 
 
 class AgentProc:
-    """One ``swarm agent`` process in its own process group (stopped by the test)."""
+    """One ``swarm agent`` process in its own process group (stopped by the test): one
+    agent (``--id``), or an agent host of several (``--ids``), ready once every one of
+    them printed its ready line."""
 
-    def __init__(self, agent_id: str, endpoint: str) -> None:
-        self.id = agent_id
+    def __init__(self, agent_ids: tuple[str, ...], endpoint: str) -> None:
+        self.id = ",".join(agent_ids)
+        who = ["--id", agent_ids[0]] if len(agent_ids) == 1 else ["--ids", self.id]
         self.err = tempfile.TemporaryFile(mode="w+")  # noqa: SIM115 - read on failure
         self.p = subprocess.Popen(
-            [sys.executable, "-m", "swarm.cli", "agent", "--id", agent_id, "--scenario", "paper",
+            [sys.executable, "-m", "swarm.cli", "agent", *who, "--scenario", "paper",
              "--connect", endpoint, "--log-level", "INFO"],
             stdout=subprocess.PIPE, stderr=self.err, text=True, start_new_session=True,
         )  # fmt: skip
         self.ready = threading.Event()
-        threading.Thread(target=self._read, name=f"stdout-{agent_id}", daemon=True).start()
+        self.ready_lines: list[str] = []
+        self._expected = {f"ready agent {a} swarm {SW}" for a in agent_ids}
+        threading.Thread(target=self._read, name=f"stdout-{self.id}", daemon=True).start()
 
     def _read(self) -> None:
         assert self.p.stdout is not None
         for line in self.p.stdout:
             if line.startswith("ready"):
-                self.ready.set()
+                self.ready_lines.append(line.strip())
+                if set(self.ready_lines) >= self._expected:
+                    self.ready.set()
 
     def stderr(self) -> str:
         self.err.seek(0)
@@ -115,9 +122,11 @@ class Feed:
 
 
 class Swarm:
-    """The test's bus plus four agent processes."""
+    """The test's bus plus the agents: four agent processes, or the ``hosts`` given (each
+    a tuple of ids run by one ``swarm agent --ids`` process)."""
 
-    def __init__(self, endpoint: str) -> None:
+    def __init__(self, endpoint: str,
+                 hosts: tuple[tuple[str, ...], ...] = tuple((a,) for a in IDS)) -> None:
         self.bus = Bus.open(BusOptions(listen=(endpoint,)))
         self.rx = Rx()
         rx = self.rx
@@ -159,7 +168,7 @@ class Swarm:
         self.feed = Feed(samples={a: {} for a in IDS}, seq=dict.fromkeys(IDS, 0))
         self.yaw_by_state_seq: dict[str, dict[int, float]] = {a: {} for a in IDS}
         self.rng = np.random.default_rng(7)
-        self.procs = [AgentProc(a, endpoint) for a in IDS]
+        self.procs = [AgentProc(h, endpoint) for h in hosts]
 
     def start(self) -> None:
         for p in self.procs:
@@ -235,6 +244,17 @@ class Swarm:
 @pytest.fixture
 def swarm(zenoh_endpoint: str) -> Iterator[Swarm]:
     s = Swarm(zenoh_endpoint)
+    try:
+        s.start()
+        yield s
+    finally:
+        s.close()
+
+
+@pytest.fixture
+def host_swarm(zenoh_endpoint: str) -> Iterator[Swarm]:
+    """The four agents in ONE ``swarm agent --ids uav1,uav2,uav3,uav4`` host process."""
+    s = Swarm(zenoh_endpoint, hosts=(IDS,))
     try:
         s.start()
         yield s
@@ -318,6 +338,21 @@ def verify_agent(s: Swarm, a: str) -> list[VelocityCmd]:
 
 
 def test_cmds_equal_the_controller_for_the_same_inputs(swarm: Swarm) -> None:
+    check_cmds_equal_the_controller(swarm)
+
+
+def test_an_agent_host_of_four_steps_like_four_agent_processes(host_swarm: Swarm) -> None:
+    assert host_swarm.procs[0].ready_lines == [f"ready agent {a} swarm {SW}" for a in IDS]
+    check_cmds_equal_the_controller(host_swarm)
+
+
+def test_an_agent_host_stops_all_its_agents_on_sigterm(host_swarm: Swarm) -> None:
+    check_sigterm_sends_final_zero_cmds(host_swarm)
+
+
+def check_cmds_equal_the_controller(swarm: Swarm) -> None:
+    """Every step of every agent recomputed (the controller's outputs within 1e-9), the
+    status at ~5 Hz with every link inside its sector."""
     swarm.publish(0.5)  # idle: filters run, poses flow, commands are zero
     swarm.control("start")
     swarm.publish(1.5)
@@ -467,6 +502,12 @@ def test_garbage_flood_neither_stops_nor_slows_the_agents(swarm: Swarm) -> None:
 
 
 def test_sigterm_sends_a_final_zero_cmd_and_exits_0(swarm: Swarm) -> None:
+    check_sigterm_sends_final_zero_cmds(swarm)
+
+
+def check_sigterm_sends_final_zero_cmds(swarm: Swarm) -> None:
+    """SIGTERM to every agent process: exit 0 within 2 s, a final zero hold cmd and a
+    shutdown status from every agent, every token gone."""
     swarm.control("start")
     swarm.publish(1.0)
     swarm.wait_all_stepped()

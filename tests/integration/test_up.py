@@ -193,3 +193,36 @@ def test_sigint_mid_run_lands_stops_cleanly_and_leaves_a_valid_mcap(tmp_path: Pa
             assert (not st.armed) or z < 0.3, st
     finally:
         _no_children_left(out_dir)
+
+
+@pytest.mark.timeout(150)
+def test_swarm_up_pack_2_flies_two_agent_hosts_and_loses_nothing(tmp_path: Path) -> None:
+    """``--pack 2``: the paper swarm's 4 agents in 2 ``swarm agent --ids`` hosts (one zenoh
+    session each); links held, nothing lost on the must-not-lose keys, every process gone."""
+    out_dir = tmp_path / "run"
+    done = _run_up(out_dir, "--duration", "20", "--speed", "2", "--pack", "2", timeout_s=130)
+    try:
+        assert done.returncode == 0, f"stdout:\n{done.stdout}\nstderr:\n{done.stderr[-4000:]}"
+        last = json.loads(done.stdout.strip().splitlines()[-1])
+        assert last["links_held"] is True and last["min_margin_m"] > 0
+        loss = last["verdict"]["loss"]
+        lost = {k: v["lost"] for k, v in loss.items() if not k.endswith("/status") and v["lost"]}
+        assert lost == {}
+        assert sum(v["received"] for k, v in loss.items() if k.endswith("/cmd")) > 0
+        logs = {p.stem for p in (out_dir / "logs").glob("*.log")}
+        assert {"agents-uav1", "agents-uav3"} <= logs and not any(
+            n.startswith("agent-") for n in logs)
+        host_argvs = [a for a in _logged_argvs(out_dir) if " agent --ids " in a]
+        assert len(host_argvs) == 2 and any(" --ids uav1,uav2 " in a for a in host_argvs)
+        # each host printed one ready line per agent
+        host_log = (out_dir / "logs" / "agents-uav3.log").read_text()
+        assert "ready agent uav3 swarm paper" in host_log
+        assert "ready agent uav4 swarm paper" in host_log
+        summary = _mcap_summary(out_dir / "run.mcap")
+        assert summary["broken"] == set()
+        topics = summary["topics"]
+        assert isinstance(topics, dict)
+        for agent in ("uav1", "uav2", "uav3", "uav4"):
+            assert topics.get(f"swarm/paper/{agent}/cmd", 0) > 0, agent
+    finally:
+        _no_children_left(out_dir)
