@@ -1,7 +1,9 @@
 """MAVLink bridge: an agent's ``cmd`` -> autopilot setpoints, autopilot telemetry -> ``state``.
 
 ``swarm bridge mavlink --id ID --mavlink URL`` (URL as pymavlink takes it: ``udpin:``,
-``udpout:``, ``tcp:``, or a serial device with ``,BAUD``).
+``udpout:``, ``tcp:``, or a serial device with ``,BAUD``). A bridge host for simulation,
+``--ids A,B,... --mavlink URL_A --mavlink URL_B ...``, runs one :class:`MavlinkBridge`
+per id (each its own MAVLink link, in its own thread) on one shared zenoh session.
 
 Sequence (each command is a COMMAND_LONG checked by its COMMAND_ACK: no ACK within
 ``ack_timeout_s`` or MAV_RESULT_TEMPORARILY_REJECTED -> resend, up to ``retries`` times;
@@ -419,10 +421,14 @@ def build_parser() -> argparse.ArgumentParser:
         prog="swarm bridge mavlink",
         description="Bridge an agent's velocity commands to an ArduPilot/PX4 autopilot.",
     )
-    p.add_argument("--id", required=True, help="agent id (as in the scenario)")
-    p.add_argument("--mavlink", required=True, metavar="URL",
+    who = p.add_mutually_exclusive_group(required=True)
+    who.add_argument("--id", help="agent id (as in the scenario)")
+    who.add_argument("--ids", metavar="ID,ID,...",
+                     help="a bridge host: these agents' bridges in one process on one zenoh "
+                          "session (one --mavlink per id, in the same order)")
+    p.add_argument("--mavlink", required=True, action="append", metavar="URL",
                    help="pymavlink URL: udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, "
-                        "/dev/ttyACM0,921600")
+                        "/dev/ttyACM0,921600 (once per id)")
     p.add_argument("--scenario", default="paper", help="scenario name or TOML path")
     p.add_argument("--arm", action="store_true", help="set GUIDED/OFFBOARD and arm")
     p.add_argument("--takeoff", type=float, metavar="ALT_M", help="take off to ALT_M (needs --arm)")
@@ -452,32 +458,72 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _ids_and_urls(args: argparse.Namespace) -> list[tuple[str, str]]:
+    """(agent id, MAVLink URL) of each bridge of this process; ValueError naming the flag
+    when the ids are empty or repeated or the --mavlink count differs."""
+    ids = [args.id] if args.id is not None else [x.strip() for x in args.ids.split(",")]
+    if any(not x for x in ids):
+        raise ValueError(f"--ids: an empty id in {args.ids!r}")
+    if len(set(ids)) != len(ids):
+        raise ValueError(f"--ids: an id given twice in {args.ids!r}")
+    if len(args.mavlink) != len(ids):
+        raise ValueError(f"{len(ids)} id(s) but {len(args.mavlink)} --mavlink URL(s): give "
+                         "one --mavlink per id, in the same order")
+    return list(zip(ids, args.mavlink, strict=True))
+
+
+def _bridge_config(args: argparse.Namespace, scenario: Any, agent_id: str, url: str,
+                   key: bytes | None) -> BridgeConfig:
+    agent = scenario.agents[scenario.agent_index(agent_id)]
+    return BridgeConfig(
+        agent_id=agent_id, swarm=scenario.swarm, url=url, yaw_enu_rad=agent.yaw_rad,
+        origin=(scenario.origin.lat_deg, scenario.origin.lon_deg, scenario.origin.alt_m),
+        arm=args.arm, takeoff_alt_m=args.takeoff, signing_key=key, rate_hz=args.rate,
+        state_hz=args.state_hz, telemetry_hz=args.telemetry_hz,
+        yaw_mode=args.yaw_mode, cmd_timeout_s=args.cmd_timeout,
+        failsafe_timeout_s=args.failsafe_timeout, failsafe_action=args.failsafe_action,
+        heartbeat_timeout_s=args.heartbeat_timeout,
+        ekf_timeout_s=args.ekf_timeout / max(args.speed, 1.0),
+        source_system=args.source_system,
+    )
+
+
+def _attach(bus: Any, cfg: BridgeConfig) -> tuple[MavlinkBridge, list[Any]]:
+    """A bridge (its MAVLink link opened) on ``bus``: its state publisher, its cmd,
+    control and agent-liveliness subscriptions and its token; returns the bridge and
+    those handles (undeclared by the caller when the bridge ends in a host)."""
+    from swarm.keys import agent_key, alive_key, ctl_key
+    from swarm.messages import Control, VelocityCmd
+
+    state_pub = bus.publisher(agent_key(cfg.swarm, cfg.agent_id, "state"), reliable=False)
+    bridge = MavlinkBridge(cfg, publish_state=state_pub.put)
+    handles = [
+        state_pub,
+        bus.subscribe(agent_key(cfg.swarm, cfg.agent_id, "cmd"), VelocityCmd,
+                      lambda _k, m: bridge.on_cmd(m)),
+        bus.subscribe(ctl_key(cfg.swarm), Control, lambda _k, m: bridge.on_control(m)),
+        bus.subscribe_liveliness(alive_key(cfg.swarm, cfg.agent_id),
+                                 lambda _k, alive: bridge.on_alive(alive)),
+        bus.liveliness_token(bridge_alive_key(cfg.swarm, cfg.agent_id)),
+    ]
+    return bridge, handles
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """``swarm bridge mavlink``: run until SIGINT/SIGTERM; exit 1 on a fatal MAVLink error."""
+    """``swarm bridge mavlink``: run until SIGINT/SIGTERM; exit 1 on a fatal MAVLink error
+    (in a host: of any of its bridges, the others running on until the stop)."""
     args = build_parser().parse_args(argv)
 
     setup_logging(args)
     from swarm.bus import Bus, BusError, options_from_args
     from swarm.config import ConfigError, load_scenario
-    from swarm.keys import agent_key, alive_key, ctl_key
-    from swarm.messages import Control, VelocityCmd
 
     prog = "swarm bridge mavlink"
     try:
+        pairs = _ids_and_urls(args)
         scenario = load_scenario(args.scenario)
-        agent = scenario.agents[scenario.agent_index(args.id)]
         key = load_signing_key(args.signing_key) if args.signing_key else None
-        cfg = BridgeConfig(
-            agent_id=args.id, swarm=scenario.swarm, url=args.mavlink, yaw_enu_rad=agent.yaw_rad,
-            origin=(scenario.origin.lat_deg, scenario.origin.lon_deg, scenario.origin.alt_m),
-            arm=args.arm, takeoff_alt_m=args.takeoff, signing_key=key, rate_hz=args.rate,
-            state_hz=args.state_hz, telemetry_hz=args.telemetry_hz,
-            yaw_mode=args.yaw_mode, cmd_timeout_s=args.cmd_timeout,
-            failsafe_timeout_s=args.failsafe_timeout, failsafe_action=args.failsafe_action,
-            heartbeat_timeout_s=args.heartbeat_timeout,
-            ekf_timeout_s=args.ekf_timeout / max(args.speed, 1.0),
-            source_system=args.source_system,
-        )
+        cfgs = [_bridge_config(args, scenario, a, url, key) for a, url in pairs]
         opts = options_from_args(args)
     except (ConfigError, SigningKeyError, KeyError, ValueError) as err:
         print(f"{prog}: {err}", file=sys.stderr)
@@ -488,25 +534,60 @@ def main(argv: Sequence[str] | None = None) -> int:
     except BusError as err:
         print(f"{prog}: {err}", file=sys.stderr)
         return 1
+    try:
+        if args.id is not None:
+            return _run_one(bus, cfgs[0], stop)
+        return _run_host(bus, cfgs, stop)
+    finally:
+        bus.close()
+
+
+def _run_one(bus: Any, cfg: BridgeConfig, stop: threading.Event) -> int:
+    """One bridge in this thread (the real deployment: one process per UAV)."""
     bridge: MavlinkBridge | None = None
     try:
-        state_pub = bus.publisher(agent_key(cfg.swarm, cfg.agent_id, "state"), reliable=False)
-        bridge = MavlinkBridge(cfg, publish_state=state_pub.put)
-        b = bridge
-        bus.subscribe(agent_key(cfg.swarm, cfg.agent_id, "cmd"), VelocityCmd,
-                      lambda _k, m: b.on_cmd(m))
-        bus.subscribe(ctl_key(cfg.swarm), Control, lambda _k, m: b.on_control(m))
-        bus.subscribe_liveliness(alive_key(cfg.swarm, cfg.agent_id),
-                                 lambda _k, alive: b.on_alive(alive))
-        bus.liveliness_token(bridge_alive_key(cfg.swarm, cfg.agent_id))
+        bridge, _handles = _attach(bus, cfg)
         return bridge.run(stop)
     except BridgeError as err:
-        print(f"{prog} {args.id}: {err}", file=sys.stderr)
+        print(f"swarm bridge mavlink {cfg.agent_id}: {err}", file=sys.stderr)
         return 1
     finally:
         if bridge is not None:
             bridge.close()
-        bus.close()
+
+
+def _run_host(bus: Any, cfgs: list[BridgeConfig], stop: threading.Event) -> int:
+    """K bridges on one shared session, each :meth:`MavlinkBridge.run` in its own thread
+    (each bridge is single-threaded on its own state). A bridge that fails ends alone:
+    its link closed, its token and subscriptions undeclared (its agent holds: "own
+    bridge gone"), the others run on. Returns 1 if any failed, else 0 (at the stop)."""
+    failed: list[str] = []
+
+    def serve(cfg: BridgeConfig) -> None:
+        bridge: MavlinkBridge | None = None
+        handles: list[Any] = []
+        try:
+            bridge, handles = _attach(bus, cfg)
+            bridge.run(stop)
+        except Exception as err:  # a host must not lose the others to one bridge
+            failed.append(cfg.agent_id)
+            print(f"swarm bridge mavlink {cfg.agent_id}: {err}", file=sys.stderr, flush=True)
+        finally:
+            for handle in handles:
+                handle.undeclare()
+            if bridge is not None:
+                bridge.close()
+
+    threads = [threading.Thread(target=serve, args=(cfg,), name=f"bridge-{cfg.agent_id}",
+                                daemon=True) for cfg in cfgs]
+    for t in threads:
+        t.start()
+    while not stop.wait(0.5) and any(t.is_alive() for t in threads):
+        pass
+    stop.set()  # every bridge gone by itself: nothing left to serve
+    for t in threads:
+        t.join(timeout=5.0)
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

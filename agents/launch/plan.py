@@ -110,8 +110,9 @@ class UpConfig:
     simulation, ``mavlink`` for external vehicles and SITL). autopilot: one of
     :data:`AUTOPILOTS`; for ``arducopter-sitl`` the resolved binary, the defaults file
     (None: SITL's own) and the home heading of every UAV (compass deg; None: each UAV's
-    scenario yaw). pack: agents per agent host process (1: one ``swarm agent --id`` per
-    UAV; K > 1: ``swarm agent --ids`` with K ids each, sharing one zenoh session).
+    scenario yaw). pack: agents (and bridges) per host process (1: one ``swarm agent
+    --id`` and one ``swarm bridge mavlink --id`` per UAV; K > 1: ``swarm agent --ids``
+    and ``swarm bridge mavlink --ids`` with K ids each, each host on one zenoh session).
     """
 
     scenario: str = "paper"
@@ -397,6 +398,8 @@ class Planner:
 
         rates = self.bridge_rates()
         alt = self.scenario.altitude_m
+        if self.cfg.pack > 1:
+            return self._bridge_hosts(endpoint, urls, rates)
         return [self._proc(
             f"bridge-{agent}", "bridge",
             swarm_argv("bridge", "mavlink", "--id", agent, "--mavlink", urls[agent],
@@ -404,6 +407,29 @@ class Planner:
                        *rates, *self.bus_args(endpoint, agent)),
             token=keys.process_alive_key(self.scenario.swarm, agent, "bridge"))
             for agent in self.ids]
+
+    def _bridge_hosts(self, endpoint: str, urls: dict[str, str],
+                      rates: list[str]) -> list[Proc]:
+        """``--pack K``: the bridges K at a time in ``swarm bridge mavlink --ids`` host
+        processes (``bridges-<first id>``), one ``--mavlink`` per id in the ids' order;
+        each waits for its K bridge tokens and names its bridges as members."""
+        from swarm import keys
+
+        k, sw = self.cfg.pack, self.scenario.swarm
+        procs = []
+        for i in range(0, len(self.ids), k):
+            group = list(self.ids[i:i + k])
+            links = [w for a in group for w in ("--mavlink", urls[a])]
+            procs.append(self._proc(
+                f"bridges-{group[0]}", "bridge",
+                swarm_argv("bridge", "mavlink", "--ids", ",".join(group), *links,
+                           "--arm", "--takeoff", repr(self.scenario.altitude_m),
+                           "--scenario", self.cfg.scenario, *rates,
+                           *self.bus_args(endpoint, "bridges")),
+                token=keys.process_alive_key(sw, group[0], "bridge"),
+                tokens=tuple(keys.process_alive_key(sw, a, "bridge") for a in group[1:]),
+                members=tuple(f"bridge-{a}" for a in group)))
+        return procs
 
     def backend_text(self) -> str:
         """The vehicles' back-end, for the start-up line."""

@@ -243,7 +243,9 @@ class Supervisor:
         self.procs.extend(procs)
 
     def named(self, name: str) -> Proc:
-        return next(p for p in self.procs if p.child.name == name)
+        """The process called ``name``, or the host process with a member of that name
+        (``bridge-uav3`` in ``bridges-uav3`` with ``--pack``)."""
+        return next(p for p in self.procs if p.child.name == name or name in p.members)
 
     def started(self, group: str) -> bool:
         """Whether any process of ``group`` was started (a start-up can fail before)."""
@@ -322,9 +324,11 @@ class Supervisor:
                             if p.group == "bridge" else
                             "its bridge holds, then lands it; the agents sensing it hold")
                     if p.members:
-                        what = (f"{len(p.members)} died with it: {', '.join(p.members)}; "
-                                "their bridges hold, then land them; the agents sensing "
-                                "them hold")
+                        what = (f"{len(p.members)} died with it: {', '.join(p.members)}; " +
+                                ("their agents hold, their autopilots hold position on "
+                                 "their own timeout" if p.group == "bridge" else
+                                 "their bridges hold, then land them; the agents sensing "
+                                 "them hold"))
                     news.append((name, f"{name} exited in flight (code "
                                        f"{p.child.proc.returncode}); {what}"))
                 continue

@@ -197,8 +197,10 @@ def test_sigint_mid_run_lands_stops_cleanly_and_leaves_a_valid_mcap(tmp_path: Pa
 
 @pytest.mark.timeout(150)
 def test_swarm_up_pack_2_flies_two_agent_hosts_and_loses_nothing(tmp_path: Path) -> None:
-    """``--pack 2``: the paper swarm's 4 agents in 2 ``swarm agent --ids`` hosts (one zenoh
-    session each); links held, nothing lost on the must-not-lose keys, every process gone."""
+    """``--pack 2``: the paper swarm's 4 agents in 2 ``swarm agent --ids`` hosts and its 4
+    bridges in 2 ``swarm bridge mavlink --ids`` hosts (one zenoh session each, a MAVLink
+    link per bridge); links held, nothing lost on the must-not-lose keys, every process
+    gone."""
     out_dir = tmp_path / "run"
     done = _run_up(out_dir, "--duration", "20", "--speed", "2", "--pack", "2", timeout_s=130)
     try:
@@ -210,8 +212,8 @@ def test_swarm_up_pack_2_flies_two_agent_hosts_and_loses_nothing(tmp_path: Path)
         assert lost == {}
         assert sum(v["received"] for k, v in loss.items() if k.endswith("/cmd")) > 0
         logs = {p.stem for p in (out_dir / "logs").glob("*.log")}
-        assert {"agents-uav1", "agents-uav3"} <= logs and not any(
-            n.startswith("agent-") for n in logs)
+        assert {"agents-uav1", "agents-uav3", "bridges-uav1", "bridges-uav3"} <= logs
+        assert not any(n.startswith(("agent-", "bridge-")) for n in logs)
         host_argvs = [a for a in _logged_argvs(out_dir) if " agent --ids " in a]
         assert len(host_argvs) == 2 and any(" --ids uav1,uav2 " in a for a in host_argvs)
         # each host printed one ready line per agent
@@ -223,6 +225,7 @@ def test_swarm_up_pack_2_flies_two_agent_hosts_and_loses_nothing(tmp_path: Path)
         topics = summary["topics"]
         assert isinstance(topics, dict)
         for agent in ("uav1", "uav2", "uav3", "uav4"):
-            assert topics.get(f"swarm/paper/{agent}/cmd", 0) > 0, agent
+            for kind in ("cmd", "state"):
+                assert topics.get(f"swarm/paper/{agent}/{kind}", 0) > 0, (agent, kind)
     finally:
         _no_children_left(out_dir)

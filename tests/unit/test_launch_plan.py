@@ -109,3 +109,18 @@ def test_a_dead_host_reports_its_agents_dead(tmp_path) -> None:
     assert sup.dead_in_flight == {"agents-uav1", "agent-uav1", "agent-uav2"}
     assert len(news) == 1 and "agent-uav1, agent-uav2" in news[0][1] and "code 3" in news[0][1]
     assert sup.check_children(flying=True) == []  # once
+
+
+def test_pack_2_puts_two_bridges_in_each_host_with_a_link_per_id(tmp_path) -> None:
+    argvs = _bridge_argvs("paper", tmp_path, pack=2)
+    one = _bridge_argvs("paper", tmp_path)
+    assert list(argvs) == ["bridges-uav1", "bridges-uav3"]
+    for host, (a, b) in zip(argvs, [("uav1", "uav2"), ("uav3", "uav4")], strict=True):
+        argv = argvs[host]
+        assert argv[argv.index("--ids") + 1] == f"{a},{b}"
+        urls = [argv[i + 1] for i, w in enumerate(argv) if w == "--mavlink"]
+        # the same kind of link per id as alone (the ports are drawn anew per plan)
+        assert len(urls) == 2 and all(u.startswith("udpout:127.0.0.1:") for u in urls)
+        alone = one[f"bridge-{a}"]
+        tail = alone[alone.index("--arm"):]
+        assert argv[argv.index("--arm"):] == tail
