@@ -280,7 +280,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="swarm scenario new --layout (default grid)")
     p.add_argument("--spacing", type=float, default=None, help="swarm scenario new --spacing, m")
     p.add_argument("--pack", default="1", metavar="K|auto",
-                   help="swarm up --pack: agents per host process (default 1)")
+                   help="swarm up --pack: agents and bridges per host process (default 1)")
     p.add_argument("--json", action="store_true",
                    help="print only one JSON object per size (no figure line)")
     p.add_argument("--up-arg", action="append", default=[], metavar="ARG",

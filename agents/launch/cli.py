@@ -86,7 +86,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="bound on waiting after take-off until every agent's yaw is within "
                         "tolerance and its targets inside s~, s (default 60)")
     p.add_argument("--pack", default="1", metavar="K|auto",
-                   help="agents per agent host process, sharing one zenoh session (default 1: "
+                   help="agents and bridges per host process, each host on one zenoh session "
+                   "(default 1: "
                    "one process per agent, as on real UAVs; auto: 1 up to "
                    f"{PACK_SINGLE_MAX_UAVS} UAVs, else about {PACK_HOSTS_PER_CORE} hosts "
                    "per core)")
