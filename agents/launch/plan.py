@@ -13,6 +13,7 @@ that they keep their meaning in simulated time.
 from __future__ import annotations
 
 import datetime as dt
+import math
 import random
 import socket
 from collections.abc import Callable
@@ -27,8 +28,18 @@ if TYPE_CHECKING:
     from bridges.sitl import Backend, InstanceLease, SitlSpec
     from swarm.config import Scenario
 
-__all__ = ["LaunchError", "Planner", "RunPaths", "UpConfig", "free_tcp_port", "free_udp_base",
-           "vehicle_tick_hz"]
+__all__ = [
+    "PACK_HOSTS_PER_CORE",
+    "PACK_SINGLE_MAX_UAVS",
+    "LaunchError",
+    "Planner",
+    "RunPaths",
+    "UpConfig",
+    "auto_pack",
+    "free_tcp_port",
+    "free_udp_base",
+    "vehicle_tick_hz",
+]
 
 #: The MAVLink bridge's defaults (its --cmd-timeout, --failsafe-timeout, --rate), scaled
 #: by --speed because the bridge measures them on the wall clock.
@@ -64,6 +75,22 @@ ROUTER_MIN_UAVS: Final[int] = 8
 #: in SITL: ArduCopter's SITL and PX4 with its SIH physics (bridges.sitl.Backend).
 SITL_AUTOPILOTS: Final[tuple[str, ...]] = ("arducopter-sitl", "px4-sih")
 AUTOPILOTS: Final[tuple[str, ...]] = ("sim", *SITL_AUTOPILOTS)
+#: ``--pack auto`` keeps one agent per process up to this many UAVs (the real deployment's
+#: shape, and at 8 UAVs the machine has room for it).
+PACK_SINGLE_MAX_UAVS: Final[int] = 8
+#: ``--pack auto`` above PACK_SINGLE_MAX_UAVS: this many agent host processes per core,
+#: so that the hosts' GILs still let both cores work while zenoh's per-process costs
+#: (sessions, routes, cold caches per delivered sample) are paid once per host.
+PACK_HOSTS_PER_CORE: Final[int] = 2
+
+
+def auto_pack(n_uavs: int, cores: int | None) -> int:
+    """``--pack auto``: agents per host process for a swarm of ``n_uavs`` on ``cores``
+    cores (``os.cpu_count()``; None counts as 1): 1 up to :data:`PACK_SINGLE_MAX_UAVS`
+    UAVs, else ceil(n / (PACK_HOSTS_PER_CORE * cores)), i.e. about two hosts per core."""
+    if n_uavs <= PACK_SINGLE_MAX_UAVS:
+        return 1
+    return max(1, math.ceil(n_uavs / (PACK_HOSTS_PER_CORE * max(1, cores or 1))))
 
 
 def vehicle_tick_hz(speed: float) -> float:
@@ -86,6 +113,9 @@ class UpConfig:
     :data:`AUTOPILOTS`; for ``arducopter-sitl`` the resolved binary, the defaults file
     (None: SITL's own) and the home heading of every UAV (compass deg; None: each UAV's
     scenario yaw); for ``px4-sih`` the resolved PX4 directory (``bin/px4``, ``etc/``).
+    pack: agents (and bridges) per host process (1: one ``swarm agent --id`` and one
+    ``swarm bridge mavlink --id`` per UAV; K > 1: ``swarm agent --ids`` and ``swarm bridge
+    mavlink --ids`` with K ids each, each host on one zenoh session).
     """
 
     scenario: str = "paper"
@@ -112,6 +142,7 @@ class UpConfig:
     foxglove: str | None = None  # [HOST:]PORT of a live Foxglove server (swarm foxglove serve)
     allow_control: bool = False
     foxglove_backlog: int = 1024
+    pack: int = 1
 
 
 @dataclass(frozen=True)
@@ -216,9 +247,10 @@ class Planner:
 
     def _proc(self, name: str, group: str, argv: list[str], *, token: str | None = None,
               ready: Callable[[str], bool] | None = None, cwd: Path | None = None,
-              env: dict[str, str] | None = None) -> Proc:
+              env: dict[str, str] | None = None,
+              tokens: tuple[str, ...] = (), members: tuple[str, ...] = ()) -> Proc:
         return Proc(Child(name, argv, self.paths.logs_dir / f"{name}.log", cwd=cwd, env=env),
-                    group, token, ready)
+                    group, token, ready, tokens, members)
 
     def router(self, endpoint: str) -> Proc:
         """The zenoh router listening on ``endpoint`` (with --router)."""
@@ -321,6 +353,8 @@ class Planner:
         # to keep their meaning in simulated time (x speed faster data).
         x = self.cfg.speed
         agent_speed = ["--stale", repr(self.scenario.safety.stale_s / x)] if x != 1.0 else []
+        if self.cfg.pack > 1:
+            return self._agent_hosts(endpoint, agent_speed)
         return [self._proc(
             f"agent-{agent}", "agent",
             swarm_argv("agent", "--id", agent, "--scenario", self.cfg.scenario,
@@ -329,6 +363,27 @@ class Planner:
                        *self.bus_args(endpoint, agent)),
             token=keys.alive_key(self.scenario.swarm, agent), ready=ready_word)
             for agent in self.ids]
+
+    def _agent_hosts(self, endpoint: str, agent_speed: list[str]) -> list[Proc]:
+        """``--pack K``: the agents K at a time in ``swarm agent --ids`` host processes,
+        named ``agents-<first id>``; each waits for its K liveliness tokens and names its
+        agents (``agent-<id>``) as its members, so that a dead host reports them."""
+        from swarm import keys
+
+        k, sw = self.cfg.pack, self.scenario.swarm
+        procs = []
+        for i in range(0, len(self.ids), k):
+            group = list(self.ids[i:i + k])
+            procs.append(self._proc(
+                f"agents-{group[0]}", "agent",
+                swarm_argv("agent", "--ids", ",".join(group), "--scenario", self.cfg.scenario,
+                           "--position-source", self.position_source, *agent_speed,
+                           "--state-dir", str(self.paths.out_dir / "state"),
+                           *self.bus_args(endpoint, "agents")),
+                token=keys.alive_key(sw, group[0]), ready=ready_word,
+                tokens=tuple(keys.alive_key(sw, a) for a in group[1:]),
+                members=tuple(f"agent-{a}" for a in group)))
+        return procs
 
     def bridge_rates(self) -> list[str]:
         """The bridges' rate and timeout flags for this swarm's size, speed and position
@@ -359,6 +414,8 @@ class Planner:
 
         rates = self.bridge_rates()
         alt = self.scenario.altitude_m
+        if self.cfg.pack > 1:
+            return self._bridge_hosts(endpoint, urls, rates)
         return [self._proc(
             f"bridge-{agent}", "bridge",
             swarm_argv("bridge", "mavlink", "--id", agent, "--mavlink", urls[agent],
@@ -366,6 +423,29 @@ class Planner:
                        *rates, *self.bus_args(endpoint, agent)),
             token=keys.process_alive_key(self.scenario.swarm, agent, "bridge"))
             for agent in self.ids]
+
+    def _bridge_hosts(self, endpoint: str, urls: dict[str, str],
+                      rates: list[str]) -> list[Proc]:
+        """``--pack K``: the bridges K at a time in ``swarm bridge mavlink --ids`` host
+        processes (``bridges-<first id>``), one ``--mavlink`` per id in the ids' order;
+        each waits for its K bridge tokens and names its bridges as members."""
+        from swarm import keys
+
+        k, sw = self.cfg.pack, self.scenario.swarm
+        procs = []
+        for i in range(0, len(self.ids), k):
+            group = list(self.ids[i:i + k])
+            links = [w for a in group for w in ("--mavlink", urls[a])]
+            procs.append(self._proc(
+                f"bridges-{group[0]}", "bridge",
+                swarm_argv("bridge", "mavlink", "--ids", ",".join(group), *links,
+                           "--arm", "--takeoff", repr(self.scenario.altitude_m),
+                           "--scenario", self.cfg.scenario, *rates,
+                           *self.bus_args(endpoint, "bridges")),
+                token=keys.process_alive_key(sw, group[0], "bridge"),
+                tokens=tuple(keys.process_alive_key(sw, a, "bridge") for a in group[1:]),
+                members=tuple(f"bridge-{a}" for a in group)))
+        return procs
 
     def backend_text(self) -> str:
         """The vehicles' back-end, for the start-up line."""

@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 import pytest
+from _swarm import logged_argvs, no_children_left
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
@@ -24,46 +25,6 @@ ROOT = Path(__file__).resolve().parents[2]
 
 def _swarm(*words: str) -> list[str]:
     return [sys.executable, "-m", "swarm.cli", *words]
-
-
-def _logged_argvs(out_dir: Path) -> list[str]:
-    """The argv line ``$ ...`` each child's log starts with."""
-    out = []
-    for path in sorted((out_dir / "logs").glob("*.log")):
-        first = path.read_text(errors="replace").split("\n", 1)[0]
-        if first.startswith("$ "):
-            out.append(first)
-    return out
-
-
-def _no_children_left(out_dir: Path) -> None:
-    """Every child of the run (they carry the run's paths or ports in argv) is gone."""
-    # The children's argv is the first line of each log; match their --connect endpoint.
-    endpoints = set()
-    for line in _logged_argvs(out_dir):
-        words = line.split()
-        if "--connect" in words:
-            endpoints.add(words[words.index("--connect") + 1])
-    deadline = time.monotonic() + 5.0
-    while True:
-        alive = []
-        for entry in Path("/proc").iterdir():
-            if not entry.name.isdigit():
-                continue
-            try:
-                cmd = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-                stat = (entry / "stat").read_text()
-            except OSError:
-                continue
-            if stat.split(")")[-1].split()[0] == "Z":
-                continue
-            if "swarm.cli" in cmd and (str(out_dir) in cmd or any(e in cmd for e in endpoints)):
-                alive.append(cmd)
-        if not alive:
-            return
-        if time.monotonic() > deadline:
-            pytest.fail(f"processes left behind: {alive}")
-        time.sleep(0.1)
 
 
 def _mcap_summary(path: Path) -> dict[str, object]:
@@ -139,7 +100,7 @@ def test_swarm_up_flies_the_paper_scenario_and_the_mcap_says_links_held(tmp_path
         assert {"recorder", "vehicles", "agent-uav1", "bridge-uav4"} <= logs
         assert (out_dir / "report").is_dir() and any((out_dir / "report").iterdir())
     finally:
-        _no_children_left(out_dir)
+        no_children_left(out_dir)
 
 
 @pytest.mark.timeout(150)
@@ -192,4 +153,40 @@ def test_sigint_mid_run_lands_stops_cleanly_and_leaves_a_valid_mcap(tmp_path: Pa
             z = st.local_pos_m[2] if st.local_pos_m is not None else 0.0
             assert (not st.armed) or z < 0.3, st
     finally:
-        _no_children_left(out_dir)
+        no_children_left(out_dir)
+
+
+@pytest.mark.timeout(150)
+def test_swarm_up_pack_2_flies_two_agent_hosts_and_loses_nothing(tmp_path: Path) -> None:
+    """``--pack 2``: the paper swarm's 4 agents in 2 ``swarm agent --ids`` hosts and its 4
+    bridges in 2 ``swarm bridge mavlink --ids`` hosts (one zenoh session each, a MAVLink
+    link per bridge); links held, nothing lost on the must-not-lose keys, every process
+    gone."""
+    out_dir = tmp_path / "run"
+    done = _run_up(out_dir, "--duration", "20", "--speed", "2", "--pack", "2", timeout_s=130)
+    try:
+        assert done.returncode == 0, f"stdout:\n{done.stdout}\nstderr:\n{done.stderr[-4000:]}"
+        last = json.loads(done.stdout.strip().splitlines()[-1])
+        assert last["links_held"] is True and last["min_margin_m"] > 0
+        loss = last["verdict"]["loss"]
+        lost = {k: v["lost"] for k, v in loss.items() if not k.endswith("/status") and v["lost"]}
+        assert lost == {}
+        assert sum(v["received"] for k, v in loss.items() if k.endswith("/cmd")) > 0
+        logs = {p.stem for p in (out_dir / "logs").glob("*.log")}
+        assert {"agents-uav1", "agents-uav3", "bridges-uav1", "bridges-uav3"} <= logs
+        assert not any(n.startswith(("agent-", "bridge-")) for n in logs)
+        host_argvs = [a for a in logged_argvs(out_dir) if " agent --ids " in a]
+        assert len(host_argvs) == 2 and any(" --ids uav1,uav2 " in a for a in host_argvs)
+        # each host printed one ready line per agent
+        host_log = (out_dir / "logs" / "agents-uav3.log").read_text()
+        assert "ready agent uav3 swarm paper" in host_log
+        assert "ready agent uav4 swarm paper" in host_log
+        summary = _mcap_summary(out_dir / "run.mcap")
+        assert summary["broken"] == set()
+        topics = summary["topics"]
+        assert isinstance(topics, dict)
+        for agent in ("uav1", "uav2", "uav3", "uav4"):
+            for kind in ("cmd", "state"):
+                assert topics.get(f"swarm/paper/{agent}/{kind}", 0) > 0, (agent, kind)
+    finally:
+        no_children_left(out_dir)

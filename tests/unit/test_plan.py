@@ -163,7 +163,7 @@ def test_gate_sizing(paper):
 
 def test_the_agent_builds_from_the_plan(paper):
     """The agent daemon's construction functions are the plan's, errors included."""
-    from agents import daemon
+    from agents.agent import derive as daemon
 
     for agent in paper.ids:
         p = plan.plan_for(paper, agent)
