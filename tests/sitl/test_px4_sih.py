@@ -8,7 +8,7 @@ and the swarm's 13-14 processes fill two cores). Measured here (2 cores shared, 
 8-11): the bridge kill 123-127 s, the profile 118 s: about 4 minutes in CI. The two 90 s
 paper flights (178-208 s each) run only with SWARM_SITL_PX4_PAPER=1: with them the PX4
 tests take over 10 minutes, and with the autopilot's positions the thinnest link's
-margin on SIH is 0.1-0.2 m (one of three flights broke it by 0.13 m; README "Flying
+margin on SIH is 0.1-0.2 m (one of five flights broke it by 0.13 m; README "Flying
 PX4 SITL").
 """
 
