@@ -21,9 +21,7 @@ import numpy as np
 
 from swarm import fov
 from swarm.control.kernel import (
-    Points,
     collision_xy,
-    edge_points_xy,
     edge_terms_xy,
     margins_xy,
     saturate_xy,
@@ -194,14 +192,14 @@ class AgentController:
             for e in self.out_edges
         ]
         self._wo_yaw = math.nan
-        # per edge at the cached yaw: (its four points, cos θ, sin θ)
-        self._wo: list[tuple[Points, float, float]] = []
+        # per edge at the cached yaw: (world offsets (8,), cos θ, sin θ)
+        self._wo: list[tuple[list[float], float, float]] = []
         self.reset()
 
     def _rotate_offsets(self, yaw: float) -> None:
         """The edges' points at R(yaw + mount) o_q, cached until the yaw changes."""
         out = []
-        for _tgt, off, rad, mount, _ch, _rho in self._edge_const:
+        for _tgt, off, _rad, mount, _ch, _rho in self._edge_const:
             th = yaw + mount
             c = math.cos(th)
             s = math.sin(th)
@@ -211,7 +209,7 @@ class AgentController:
                 c * off[4] - s * off[5], s * off[4] + c * off[5],
                 c * off[6] - s * off[7], s * off[6] + c * off[7],
             ]  # fmt: skip
-            out.append((edge_points_xy(wo, rad), c, s))
+            out.append((wo, c, s))
         self._wo = out
         self._wo_yaw = yaw
 
@@ -231,14 +229,14 @@ class AgentController:
             self._rotate_offsets(yaw)
         px, py = float(own_pos_m[0]), float(own_pos_m[1])
         out: list[tuple[float, ...] | None] = []
-        for (tgt, _off, rad, _m, _ch, _rho), (points, _c, _s) in zip(
+        for (tgt, _off, rad, _m, _ch, _rho), (wo, _c, _s) in zip(
             self._edge_const, self._wo, strict=True
         ):
             tpos = neighbours_m.get(tgt)
             if tpos is None:
                 out.append(None)
                 continue
-            *_, d2s = edge_terms_xy(px, py, float(tpos[0]), float(tpos[1]), points,
+            *_, d2s = edge_terms_xy(px, py, float(tpos[0]), float(tpos[1]), wo, rad,
                                     self.params.eps_frac)
             out.append(tuple(margins_xy(d2s, rad)))
         return out
@@ -393,7 +391,7 @@ class AgentController:
         rc2 = self.params.r_c_m * self.params.r_c_m
         predicted = ahead is not nbrs
         in_sector = fov.in_sector_xy
-        for e, ((tgt, _off, rad, _mount, cos_half, rho_s), (points, c, s)) in enumerate(
+        for e, ((tgt, _off, rad, _mount, cos_half, rho_s), (wo, c, s)) in enumerate(
             zip(self._edge_const, self._wo, strict=True)
         ):
             tpos = nbrs.get(tgt)
@@ -401,10 +399,10 @@ class AgentController:
                 missing.append(tgt)
                 continue
             tx, ty = tpos
-            gx, gy, en, cl, d2s = edge_terms_xy(px, py, tx, ty, points, eps_frac)
+            gx, gy, en, cl, d2s = edge_terms_xy(px, py, tx, ty, wo, rad, eps_frac)
             if predicted:
                 ax, ay = ahead[tgt]
-                gx, gy, _en, cl, _d2s = edge_terms_xy(qx, qy, ax, ay, points, eps_frac)
+                gx, gy, _en, cl, _d2s = edge_terms_xy(qx, qy, ax, ay, wo, rad, eps_frac)
             ux = ux + kf * gx
             uy = uy + kf * gy
             energy[e] = en

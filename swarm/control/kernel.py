@@ -5,91 +5,92 @@ The same floating-point expressions as the vectorised reference in
 test checks it on random configurations). On arrays of 4 points plain floats are several
 times faster than numpy: this runs in the agent's uwb -> cmd path.
 
-Each edge's four virtual points come as one flat list *points* (12,) of
-``(ox, oy, rho)`` triples, q = 1..4 in order: (ox, oy) the world offset R(θ)o_q (m) and
-rho = ρ_q (m); the clamp is ε = eps_frac·ρ_q². The first point keeps j inside its disk
-(s ≤ −ε), the other three keep j outside theirs (s ≥ ε). :func:`edge_points_xy` builds
-them (the controller once per yaw, :func:`agent_command` per call). Flat, not four
-tuples: building the tuples cost ~0.5 us per edge, more than the loop over the points.
+An edge's four virtual points come as their world offsets ``wo`` (8,), R(θ)o_q flattened
+(m), and radii ``rad`` (4,), ρ_q (m), q = 1..4 in order; the clamp is ε = eps_frac·ρ_q².
+The first point keeps j inside its disk (s ≤ −ε), the other three keep j outside theirs
+(s ≥ ε). The point term is written once (``_POINT_TERM``) and unrolled over the four
+points when this module is imported.
 
 Pure: numpy and the standard library only.
 """
 
 from __future__ import annotations
 
+import linecache
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
 from swarm.control.params import MAX_LIMITER_DT_S, ControlParams, checked_array
 
 __all__ = [
-    "Points",
     "agent_command",
     "collision_xy",
-    "edge_points_xy",
     "edge_terms_xy",
     "margins_xy",
     "saturate_xy",
 ]
 
-#: The four virtual points of an edge, flat: (ox, oy, ρ) × 4; see the module docstring.
-Points = list[float]
+# The law's term of one virtual point q of edge i→j, written once. The fast path runs it
+# unrolled over q = 1..4 (a loop over the points costs ~10 % of an agent's step at k ≥ 10,
+# in loop overhead and index arithmetic); :func:`_unrolled` writes that unrolled function
+# from this expression, in the same order as law.py's (q1 keeps j inside its disk, s ≤ −ε;
+# q2..q4 keep it outside, s ≥ ε).
+_POINT_TERM = """
+    dx{q} = (px + wo[{ix}]) - tx
+    dy{q} = (py + wo[{iy}]) - ty
+    d2{q} = dx{q} * dx{q} + dy{q} * dy{q}
+    r2 = rad[{i}] * rad[{i}]
+    s{q} = d2{q} - r2
+    e = eps_frac * r2
+    if s{q} {beyond} {bound}:
+        s{q} = {bound}
+        clamped = True
+    ss{q} = s{q} * s{q}
+    c{q} = 4.0 / (ss{q} * s{q})"""
 
-_OUTER = (3, 6, 9)  # where the points q = 2..4 start in a flat Points
+_EDGE_TERMS_DOC = """One edge i→j: (Σ_q coef·diff_x, Σ_q coef·diff_y, Σ_q V^q, clamped, d²[4]).
 
-
-def edge_points_xy(wo: Sequence[float], rad: Sequence[float]) -> Points:
-    """The four points of one edge from its world offsets ``wo`` (8,) flattened (m) and
-    radii ``rad`` (4,) (m)."""
-    return [wo[0], wo[1], rad[0], wo[2], wo[3], rad[1],
-            wo[4], wo[5], rad[2], wo[6], wo[7], rad[3]]
-
-
-def edge_terms_xy(  # noqa: PLR0917 - the fast path
-    px: float, py: float, tx: float, ty: float, points: Sequence[float], eps_frac: float
-) -> tuple[float, float, float, bool, list[float]]:
-    """One edge i→j: (Σ_q coef·diff_x, Σ_q coef·diff_y, energy Σ_q V^q, clamped, d²[4]).
-
-    (px, py) the sensing agent, (tx, ty) the target (ENU m); coef = 4/s³ with the clamped
-    s, so ∇V = −(gx, gy) (see :func:`swarm.control.law.fov_gradient`); d² (m²) the squared
-    distances ‖x_i^q − x_j‖² (for the margins).
+    (px, py) the sensing agent, (tx, ty) the target (ENU m); wo (8,) the four points'
+    world offsets R(θ)o_q flattened (m), rad (4,) their radii ρ_q (m), the clamp
+    ε = eps_frac·ρ_q². coef = 4/s³ with the clamped s, so ∇V = −(gx, gy) (see
+    :func:`swarm.control.law.fov_gradient`); d² (m²) the squared distances
+    ‖x_i^q − x_j‖² (for the margins). Written by :func:`_unrolled` from ``_POINT_TERM``.
     """
-    rho = points[2]  # q = 1 keeps j inside: s ≤ −ε
-    dx = (px + points[0]) - tx
-    dy = (py + points[1]) - ty
-    d2 = dx * dx + dy * dy
-    r2 = rho * rho
-    s = d2 - r2
-    eps = eps_frac * r2
-    clamped = s > -eps
-    if clamped:
-        s = -eps
-    ss = s * s
-    c = 4.0 / (ss * s)
-    gx = c * dx
-    gy = c * dy
-    energy = 1.0 / ss
-    d2s = [d2]
-    for q in _OUTER:  # q = 2..4 keep j outside: s ≥ ε
-        rho = points[q + 2]
-        dx = (px + points[q]) - tx
-        dy = (py + points[q + 1]) - ty
-        d2 = dx * dx + dy * dy
-        r2 = rho * rho
-        s = d2 - r2
-        eps = eps_frac * r2
-        if s < eps:
-            s = eps
-            clamped = True
-        ss = s * s
-        c = 4.0 / (ss * s)
-        gx += c * dx
-        gy += c * dy
-        energy += 1.0 / ss
-        d2s.append(d2)
-    return gx, gy, energy, clamped, d2s
+
+
+def _unrolled() -> Callable[..., tuple[float, float, float, bool, tuple[float, ...]]]:
+    """:func:`edge_terms_xy`, the point term unrolled over q = 1..4 and compiled once.
+
+    Its source is registered with :mod:`linecache`, so tracebacks and debuggers show it.
+    """
+    terms = "".join(
+        _POINT_TERM.format(q=q, ix=2 * (q - 1), iy=2 * q - 1, i=q - 1,
+                           beyond=">" if q == 1 else "<", bound="-e" if q == 1 else "e")
+        for q in (1, 2, 3, 4)
+    )
+    source = (
+        "def edge_terms_xy(px, py, tx, ty, wo, rad, eps_frac):\n"
+        "    clamped = False"
+        + terms
+        + "\n    gx = ((c1 * dx1 + c2 * dx2) + c3 * dx3) + c4 * dx4"
+        "\n    gy = ((c1 * dy1 + c2 * dy2) + c3 * dy3) + c4 * dy4"
+        "\n    energy = ((1.0 / ss1 + 1.0 / ss2) + 1.0 / ss3) + 1.0 / ss4"
+        "\n    return gx, gy, energy, clamped, (d21, d22, d23, d24)\n"
+    )
+    filename = f"<{__name__}: edge_terms_xy, generated>"
+    linecache.cache[filename] = (len(source), None, source.splitlines(True), filename)
+    namespace: dict[str, object] = {}
+    exec(compile(source, filename, "exec"), namespace)  # our own template, no input
+    fn = namespace["edge_terms_xy"]
+    fn.__module__ = __name__  # type: ignore[attr-defined]
+    fn.__qualname__ = "edge_terms_xy"  # type: ignore[attr-defined]
+    fn.__doc__ = _EDGE_TERMS_DOC
+    return fn  # type: ignore[return-value]
+
+
+edge_terms_xy = _unrolled()
 
 
 def margins_xy(d2s: Sequence[float], rad: Sequence[float]) -> list[float]:
@@ -193,8 +194,7 @@ def agent_command(  # noqa: PLR0917 - positional order fixed by API.md
     uy = 0.0
     kf = params.k_fov
     for e, (tx, ty) in enumerate(nb.tolist()):
-        points = edge_points_xy(off[e], rad[e])
-        gx, gy, _, _, _ = edge_terms_xy(px, py, tx, ty, points, eps_frac)
+        gx, gy, _, _, _ = edge_terms_xy(px, py, tx, ty, off[e], rad[e], eps_frac)
         ux = ux + kf * gx
         uy = uy + kf * gy
     if params.collision and oth:

@@ -557,8 +557,9 @@ def test_kernel_equals_law_bit_for_bit(seed):
         ref = C.fov_gradient(pi, pj[None], wo[None], vp.radii_m[None], eps)
         law = C.swarm_command_detail(np.stack([pi, pj]), np.array([[0, 1]]), wo[None],
                                      vp.radii_m[None], params)
-        points = kernel.edge_points_xy(wo.reshape(8).tolist(), vp.radii_m.tolist())
-        gx, gy, energy, clamped, d2s = kernel.edge_terms_xy(*pi.tolist(), *pj.tolist(), points,
+        gx, gy, energy, clamped, d2s = kernel.edge_terms_xy(*pi.tolist(), *pj.tolist(),
+                                                            wo.reshape(8).tolist(),
+                                                            vp.radii_m.tolist(),
                                                             eps)
         g = ref.grad_m[0]
         assert gx == -(((g[0, 0] + g[1, 0]) + g[2, 0]) + g[3, 0])
