@@ -87,6 +87,7 @@ import logging
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any
 
 from swarm import keys
@@ -164,7 +165,7 @@ class CoreConfig:
         if len(self.sectors) != len(self.out_targets):
             raise ValueError("sectors must give one sector index per out-target")
 
-    @property
+    @cached_property
     def subscribed_ids(self) -> tuple[str, ...]:
         """Agents whose pose this agent subscribes: out-neighbours then collision candidates."""
         seen = dict.fromkeys(self.out_targets)
