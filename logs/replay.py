@@ -12,7 +12,8 @@ the daemon builds it, from :func:`swarm.plan.plan_for`) on that agent's recorded
 inputs, one step per recorded control-step command (``cmd.src_t_ns != 0``; the daemon's
 timer holds carry 0 and are skipped): the own position sample with ``t_ns ==
 cmd.src_t_ns`` (``uwb``, or the ``state``'s ``scenario_pos_m``), the neighbour poses named
-by ``cmd.nbr_seq`` (the own id in it names the VehicleState whose yaw was used),
+by ``cmd.nbr_seq``, the yaw of the VehicleState named by ``cmd.state_seq`` (in
+recordings made before that field, by the own id in ``nbr_seq``),
 started = ``cmd.mode != "idle"``, the hold reason when ``cmd.mode == "hold"``, and the
 leader's reference time from the first non-idle step (the daemon's rule). It reports the
 largest deviation |u_replayed − u_recorded| (m/s, max norm over x, y) per agent. The
@@ -237,12 +238,15 @@ def verify(rec: Recording, scenario: Scenario) -> VerifyReport:
             nbr_v: dict[str, tuple[float, float]] = {}
             yaw: float | None = None
             missing = False
+            # recordings made before cmd.state_seq named that state by the own id in nbr_seq
+            yaw_seq = cmd.state_seq if cmd.state_seq is not None else cmd.nbr_seq.get(agent)
+            if yaw_seq is not None:
+                yaw = state_yaw.get(yaw_seq)
+                if yaw is None:
+                    missing = True
+                    res.problems.append(f"cmd seq {cmd.seq}: no state seq {yaw_seq} for yaw")
             for j, seq in cmd.nbr_seq.items():
                 if j == agent:
-                    yaw = state_yaw.get(seq)
-                    if yaw is None:
-                        missing = True
-                        res.problems.append(f"cmd seq {cmd.seq}: no state seq {seq} for yaw")
                     continue
                 table = poses.get(j)
                 if table is None:

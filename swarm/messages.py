@@ -156,7 +156,9 @@ class VelocityCmd(_Base, frozen=True, forbid_unknown_fields=True, kw_only=True):
     above (ENU). mode: ``track`` (control law output), ``hold`` (zero velocity, ``reason``
     says why) or ``idle`` (not started; zero velocity). src_t_ns: ``t_ns`` of the own
     position sample the step used. nbr_seq: ``seq`` of each neighbour ``Pose`` used in the
-    step (id -> seq), so ``swarm replay --verify`` can rebuild the exact inputs.
+    step (id -> seq) and state_seq the ``seq`` of the own ``VehicleState`` whose yaw turned
+    the sectors (None: the scenario's yaw), so ``swarm replay --verify`` can rebuild the
+    exact inputs.
     ref_t0_ns: origin of the leader reference on the own samples' clock (``t_ref = (src_t_ns
     - ref_t0_ns) / 1e9``), set on every control step after ``start``; it survives a restart
     of the agent (the daemon's state file), so replay need not guess it.
@@ -172,6 +174,7 @@ class VelocityCmd(_Base, frozen=True, forbid_unknown_fields=True, kw_only=True):
     src_t_ns: TimeNs
     nbr_seq: dict[Id, Seq] = {}
     ref_t0_ns: TimeNs | None = None
+    state_seq: Seq | None = None
 
 
 class VehicleState(_Base, frozen=True, forbid_unknown_fields=True, kw_only=True):

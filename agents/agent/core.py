@@ -68,8 +68,8 @@ Rules the core implements (documented here once; tests in tests/unit/test_daemon
   origin is the first sample stepped with the gate open.
 - **Yaw.** Sectors turn with the yaw in the latest own ``VehicleState`` that reports one
   (``yaw_rad`` not None), else with the scenario's. When a reported yaw was used, the
-  step's ``cmd.nbr_seq`` also holds this agent's own id -> the seq of that VehicleState
-  (compatible use of the field, so replay can rebuild the yaw). Status flags
+  step's ``cmd.state_seq`` is the seq of that VehicleState (so replay can rebuild the
+  yaw). Status flags
   ``yaw_mismatch`` when it differs from the scenario's by more than
   ``safety.yaw_tolerance_rad``.
 - **Bad input never kills the agent.** The bus drops and counts payloads that fail
@@ -400,8 +400,6 @@ class AgentCore:
         reason = self._hold_reason(problems, (x, y), nbr_m, mono_ns)
         self._take_origin(t_ns)
         t_ref_s = (t_ns - self.start_t0_ns) / 1e9 if self.start_t0_ns is not None else 0.0
-        if self.yaw_state_seq is not None:
-            nbr_seq[self.config.agent_id] = self.yaw_state_seq
 
         result = self.controller.step(
             t_ns=t_ns,
@@ -513,6 +511,7 @@ class AgentCore:
             src_t_ns=t_ns,
             nbr_seq=nbr_seq,
             ref_t0_ns=self.start_t0_ns,
+            state_seq=self.yaw_state_seq,
         )
         self._seq.cmd += 1
         fp, fv = result.filtered_xy_m, result.vel_est_xy_mps

@@ -313,10 +313,11 @@ def verify_agent(s: Swarm, a: str) -> list[VelocityCmd]:
         if c.ref_t0_ns is not None:
             t0 = c.ref_t0_ns  # the reference origin: the first step with the start gate open
         pos, _ = published[c.src_t_ns]
-        nbrs = {j: poses[j][seq].pos_m[:2] for j, seq in c.nbr_seq.items() if j != a}
-        vels = {j: poses[j][seq].vel_mps[:2] for j, seq in c.nbr_seq.items() if j != a}
-        # the own id in nbr_seq names the VehicleState whose yaw turned the sectors
-        yaw = s.yaw_by_state_seq[a][c.nbr_seq[a]] if a in c.nbr_seq else None
+        assert a not in c.nbr_seq  # the own state's seq is cmd.state_seq
+        nbrs = {j: poses[j][seq].pos_m[:2] for j, seq in c.nbr_seq.items()}
+        vels = {j: poses[j][seq].vel_mps[:2] for j, seq in c.nbr_seq.items()}
+        # state_seq names the VehicleState whose yaw turned the sectors
+        yaw = s.yaw_by_state_seq[a][c.state_seq] if c.state_seq is not None else None
         started = c.mode != "idle"
         r = ctrl.step(
             t_ns=c.src_t_ns, own_pos_m=pos[:2], neighbours_m=nbrs, yaw_rad=yaw,
@@ -360,7 +361,7 @@ def check_cmds_equal_the_controller(swarm: Swarm) -> None:
     swarm.report_yaw("uav1", math.radians(17.0))
     swarm.publish(1.0)
     swarm.wait_all_stepped()
-    turned = [c for _, c in swarm.steps("uav1") if "uav1" in c.nbr_seq]
+    turned = [c for _, c in swarm.steps("uav1") if c.state_seq is not None]
     # ~50 samples follow the report; the state and the own samples come on different
     # zenoh subscriber threads, so the yaw may land a sample or two early or late
     assert 30 <= len(turned) <= 53, len(turned)

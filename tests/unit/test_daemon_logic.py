@@ -427,7 +427,8 @@ def test_reported_yaw_turns_the_sectors_and_flags_mismatch(scenario):
     core.handle("state", key("uav2", "state"), state("uav2", 41, yaw=yaw), 1 * MS, 0)
     core.handle("state", key("uav2", "state"), state("uav2", 42), 2 * MS, 0)  # no yaw: keep
     out = own(core, 0, 10 * MS, 4.5, 1.0)
-    assert out.cmd.nbr_seq["uav2"] == 41  # own id -> seq of the VehicleState whose yaw was used
+    assert out.cmd.state_seq == 41  # the VehicleState whose yaw was used
+    assert "uav2" not in out.cmd.nbr_seq
     nb = {a.id: a.start_pos_m for a in scenario.agents if a.id != "uav2"}
     exp = ref.step(t_ns=T_OFFSET + 10 * MS, own_pos_m=(4.5, 1.0), neighbours_m=nb,
                    yaw_rad=yaw, started=True, hold_reason=None, t_ref_s=0.0)  # fmt: skip
@@ -448,7 +449,7 @@ def test_mavlink_position_source_steps_on_state(scenario):
     assert core.handle("state", key("uav2", "state"), state("uav2", 1, yaw=0.0), 11 * MS, 0) is None
     st = state("uav2", 2, yaw=0.0, pos=(4.5, 1.0, 5.0))
     out = core.handle("state", key("uav2", "state"), st, 12 * MS, 0)
-    assert out.cmd.src_t_ns == st.t_ns and out.cmd.nbr_seq["uav2"] == 2
+    assert out.cmd.src_t_ns == st.t_ns and out.cmd.state_seq == 2
 
 
 def test_status_links_and_loop_rate(scenario):
