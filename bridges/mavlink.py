@@ -48,7 +48,8 @@ as soon as it arrives, not up to a state period later), and at ``--state-hz`` wh
 position came; a liveliness token ``swarm/<swarm>/<id>/alive/bridge``
 (:func:`bridge_alive_key`). ``VehicleState.pos_t_ns`` is when the autopilot measured that
 position: its ``time_boot_ms`` mapped to our wall clock with a one-way-delay-robust
-offset estimate (:class:`swarm.clock.OffsetEstimator`), never later than the arrival. A
+offset and rate estimate (:class:`swarm.clock.OffsetEstimator`; a SITL's speed-up is a
+rate), never later than the arrival. A
 GLOBAL_POSITION_INT without a fix (ArduPilot sends lat = lon = 0 before it has one) is
 not a position: ``scenario_pos_m`` stays None until the first real one.
 

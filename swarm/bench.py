@@ -9,7 +9,10 @@ Figures (printed, never asserted in tests):
   extra collision candidates, one of them inside R_c;
 - batch simulator throughput in agent-steps/s for n = 4, 100, 1000 agents
   (:func:`swarm.sim.sim_swarm`: collision avoidance on, UWB noise, wind, filter), and the
-  growth of the cost per agent-step from n = 100 to n = 1000.
+  growth of the cost per agent-step from n = 100 to n = 1000;
+- :meth:`swarm.clock.SenderClocks.observe` (an agent calls it per message) in ns per call,
+  on a 50 Hz stream with 1-5 ms delays and a stall now and then, for a sender clock at
+  rate 1 and at rate 0.5 (``swarm up --speed 0.5``'s vehicles).
 
 Timing lives here, not in the pure modules.
 """
@@ -27,9 +30,11 @@ from typing import Any
 import numpy as np
 
 from swarm import control, fov, sim
+from swarm.clock import SenderClocks
 
 K_VALUES = (1, 3, 10, 100)
 N_VALUES = (4, 100, 1000)
+CLOCK_RATES = (1.0, 0.5)
 
 
 def _controller_inputs(k: int) -> tuple[control.AgentController, dict[str, tuple[float, float]]]:
@@ -157,6 +162,40 @@ def bench_sim(n_values: Sequence[int] = N_VALUES, *, quick: bool = False) -> lis
     return out
 
 
+def _clock_stream(n: int, rate: float) -> list[tuple[int, int]]:
+    """n (t_send_ns, t_recv_ns) of a 50 Hz sender whose clock runs at ``rate`` (sender s
+    per our s), an hour's offset, 1-5 ms delays and a 300 ms stall every 500th sample."""
+    rng = np.random.default_rng(7)
+    delay_ns = rng.integers(1_000_000, 5_000_000, n)
+    delay_ns[::500] += 300_000_000
+    out = []
+    for k in range(n):
+        t_recv_ns = 5_000_000_000 + k * 20_000_000
+        out.append((3_600_000_000_000 + int(t_recv_ns * rate), t_recv_ns + int(delay_ns[k])))
+    return out
+
+
+def bench_clock(
+    rates: Sequence[float] = CLOCK_RATES, *, quick: bool = False
+) -> list[dict[str, Any]]:
+    """ns per :meth:`SenderClocks.observe` call (best / median of repeats), per rate."""
+    n = 5_000 if quick else 30_000  # 100 s / 600 s of a 50 Hz stream: windows fill and turn
+    out = []
+    for rate in rates:
+        stream = _clock_stream(n, rate)
+        per = []
+        for _ in range(3 if quick else 5):
+            clocks = SenderClocks()
+            observe = clocks.observe
+            t0 = time.perf_counter_ns()
+            for t_send_ns, t_recv_ns in stream:
+                observe("uav2", t_send_ns, t_recv_ns)
+            per.append((time.perf_counter_ns() - t0) / n)
+        out.append({"rate": rate, "samples": n, "observe_ns": min(per),
+                    "observe_median_ns": statistics.median(per)})
+    return out
+
+
 def run(*, quick: bool = False) -> dict[str, Any]:
     """All core figures as one JSON-able dict."""
     ctl = bench_control(quick=quick)
@@ -168,6 +207,7 @@ def run(*, quick: bool = False) -> dict[str, Any]:
     return {
         "control": ctl,
         "sim": sims,
+        "clock": bench_clock(quick=quick),
         "sim_cost_growth_100_to_1000": growth,
         "targets": {
             "controller_step_us_at_k3": 30.0,
@@ -194,6 +234,11 @@ def _print_table(res: dict[str, Any]) -> None:
     g = res["sim_cost_growth_100_to_1000"]
     if g is not None:
         print(f"  cost per agent-step, n=1000 vs n=100: {g:.2f}x (target <= 1.5x)")
+    if res.get("clock"):
+        print("SenderClocks.observe per message (ns, best / median of repeats)")
+        for r in res["clock"]:
+            print(f"  rate {r['rate']:>4}  {r['observe_ns']:.0f} / {r['observe_median_ns']:.0f}"
+                  f"  ({r['samples']} samples)")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -23,9 +23,11 @@ Rules the core implements (documented here once; tests in tests/unit/test_daemon
 - **Ages include waiting.** Every input (neighbour pose, watcher cmd, own sample) is
   dated by its *send* time on this process's monotonic clock: the sender's stamp
   (``Pose.t_ns``, ``VelocityCmd.t_ns``, ``Uwb.t_ns``, ``VehicleState.pos_t_ns`` or
-  ``t_ns``) mapped by :class:`swarm.clock.SenderClocks` (per key, the windowed minimum
-  of handling minus send time: robust to one-way delay, blind to any constant offset
-  between the clocks, never later than the handling). So a sample that waited in a
+  ``t_ns``) mapped by :class:`swarm.clock.SenderClocks` (per key, the lower envelope
+  of handling vs send time: a windowed minimum with the rate of the sender's clock
+  fitted, robust to one-way delay, blind to any constant offset between the clocks and
+  to a sender clock at another rate, as the vehicles' at ``swarm up --speed 0.5``,
+  never later than the handling). So a sample that waited in a
   socket, in zenoh's queue or behind a starved thread is as old as it is, not as old
   as its callback. ``mono_ns`` of an event is when it is handled.
 - **Staleness**: a neighbour pose is stale when, at the handling of the own sample

@@ -280,8 +280,12 @@ def test_bench_core_reports_every_figure(capsys):
     assert ctl[0]["k"] == 1 and ctl[0]["controller_step_us"] > 0 and ctl[0]["agent_command_us"] > 0
     rows = bench.bench_sim([4], quick=True)
     assert rows[0]["n"] == 4 and rows[0]["agent_steps_per_s"] > 0
-    bench._print_table({"control": ctl, "sim": rows, "sim_cost_growth_100_to_1000": None})
-    assert "agent-steps/s" in capsys.readouterr().out
+    clock = bench.bench_clock([0.5], quick=True)
+    assert clock[0]["rate"] == 0.5 and clock[0]["observe_ns"] > 0 and clock[0]["samples"] > 0
+    bench._print_table({"control": ctl, "sim": rows, "sim_cost_growth_100_to_1000": None,
+                        "clock": clock})
+    out = capsys.readouterr().out
+    assert "agent-steps/s" in out and "SenderClocks.observe" in out
 
 
 def test_paper_min_margin_is_pinned_bit_for_bit(paper):
