@@ -38,8 +38,11 @@ from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parents[2]
-if str(ROOT) not in sys.path:  # `python tests/integration/_swarm.py observe` from anywhere
-    sys.path.insert(0, str(ROOT))
+for _path in (ROOT, ROOT / "tests"):  # `python tests/integration/_swarm.py observe` from anywhere
+    if str(_path) not in sys.path:
+        sys.path.insert(0, str(_path))
+
+from _procs import live_processes, run_endpoints, wait_none_left  # noqa: E402
 
 from agents.launch.flight import AIRBORNE_FRAC, LANDED_M  # noqa: E402
 from agents.launch.plan import (  # noqa: E402
@@ -713,46 +716,17 @@ def assert_nothing_lost(path: Path, *, restarted: Mapping[str, int] | None = Non
     return losses
 
 
-def logged_argvs(out_dir: Path) -> list[str]:
-    """The argv line ``$ ...`` each child's log starts with."""
-    out = []
-    for path in sorted((out_dir / "logs").glob("*.log")):
-        first = path.read_text(errors="replace").split("\n", 1)[0]
-        if first.startswith("$ "):
-            out.append(first)
-    return out
-
-
 def no_children_left(out_dir: Path) -> None:
     """Every child of the run (they carry the run's paths or ports in argv) is gone."""
-    import pytest
+    run = str(out_dir)
+    # the children's argv is the first line of each log: match their --connect endpoint
+    endpoints = run_endpoints(out_dir)
 
-    # The children's argv is the first line of each log; match their --connect endpoint.
-    endpoints = set()
-    for line in logged_argvs(out_dir):
-        words = line.split()
-        if "--connect" in words:
-            endpoints.add(words[words.index("--connect") + 1])
-    deadline = time.monotonic() + 5.0
-    while True:
-        alive = []
-        for entry in Path("/proc").iterdir():
-            if not entry.name.isdigit():
-                continue
-            try:
-                cmd = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-                stat = (entry / "stat").read_text()
-            except OSError:
-                continue
-            if stat.split(")")[-1].split()[0] == "Z":
-                continue
-            if "swarm.cli" in cmd and (str(out_dir) in cmd or any(e in cmd for e in endpoints)):
-                alive.append(cmd)
-        if not alive:
-            return
-        if time.monotonic() > deadline:
-            pytest.fail(f"processes left behind: {alive}")
-        time.sleep(0.1)
+    def alive() -> list[str]:
+        return [p.cmdline for p in live_processes() if "swarm.cli" in p.cmdline
+                and (run in p.cmdline or endpoints.intersection(p.argv))]
+
+    wait_none_left(alive, "processes", timeout_s=5.0)
 
 
 def path_swarm(losses: Mapping[str, Any]) -> str:

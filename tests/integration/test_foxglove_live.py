@@ -21,6 +21,7 @@ from pathlib import Path
 import jsonschema
 import pytest
 from _foxglove_client import FoxgloveClient
+from _procs import live_processes
 from referencing import Registry, Resource
 from referencing.jsonschema import DRAFT202012
 
@@ -440,14 +441,9 @@ def _proc_cpu_s(pid: int) -> float:
 
 
 def _serve_pid(port: int) -> int:
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                cmd = (entry / "cmdline").read_bytes().split(b"\0")
-            except OSError:
-                continue
-            if b"serve" in cmd and f"127.0.0.1:{port}".encode() in cmd:
-                return int(entry.name)
+    for p in live_processes():
+        if "serve" in p.argv and f"127.0.0.1:{port}" in p.argv:
+            return p.pid
     raise AssertionError(f"no swarm foxglove serve process on port {port}")
 
 

@@ -16,7 +16,8 @@ import time
 from pathlib import Path
 
 import pytest
-from _swarm import logged_argvs, no_children_left
+from _procs import logged_argvs
+from _swarm import no_children_left
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 

@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from _procs import live_processes
 
 pytestmark = [pytest.mark.integration]
 
@@ -34,13 +35,5 @@ def test_a_sitl_that_dies_at_boot_fails_the_start_up(tmp_path: Path) -> None:
     # each instance got its directory and parameter file before it was started
     assert sorted(p.name for p in (run / "sitl").iterdir()) == ["uav1", "uav2", "uav3", "uav4"]
     assert all((run / "sitl" / a / "swarm.parm").is_file() for a in ("uav1", "uav4"))
-    left = [p for p in Path("/proc").iterdir() if p.name.isdigit()
-            and str(run) in _cmdline(p)]
-    assert not left, [_cmdline(p) for p in left]
-
-
-def _cmdline(proc_dir: Path) -> str:
-    try:
-        return (proc_dir / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-    except OSError:
-        return ""
+    left = [p.cmdline for p in live_processes() if str(run) in p.cmdline]
+    assert not left, left

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from _procs import live_processes, run_endpoints, wait_none_left
 
 BIN = os.environ.get("SWARM_SITL_ARDUCOPTER", "")
 needs_sitl = pytest.mark.skipif(
@@ -73,49 +74,18 @@ def run_up(out_dir: Path, *args: str, timeout_s: float = 600.0) -> tuple[int, di
     return proc.returncode, verdict
 
 
-def _proc_entries() -> list[tuple[int, str, str]]:
-    out = []
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            cmd = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-            stat = (entry / "stat").read_text()
-            cwd = os.readlink(entry / "cwd")
-        except OSError:
-            continue
-        if stat.split(")")[-1].split()[0] == "Z":
-            continue
-        out.append((int(entry.name), cmd, cwd))
-    return out
-
-
-def _run_endpoints(run_dir: Path) -> set[str]:
-    """The bus endpoints the run's children connected to (their logs' first line is the
-    argv): a bridge's argv names no run directory, but its endpoint is the run's own."""
-    out = set()
-    for log in (run_dir / "logs").glob("*.log"):
-        words = log.read_text(errors="replace").split("\n", 1)[0].split()
-        if words[:1] == ["$"] and "--connect" in words[:-1]:
-            out.add(words[words.index("--connect") + 1])
-    return out
-
-
 def no_process_left(run_dir: Path, timeout_s: float = 10.0) -> None:
     """No arducopter, px4 or swarm process of the run (``run_dir`` in its cwd or argv, or
     the run's bus endpoint in its argv) is left (bounded wait)."""
     run = str(run_dir)
-    marks = [*_run_endpoints(run_dir)]
-    deadline = time.monotonic() + timeout_s
-    while True:
-        left = [(pid, cmd) for pid, cmd, cwd in _proc_entries()
-                if any(word in cmd for word in ("arducopter", "bin/px4", "swarm.cli"))
-                and (run in cwd or run in cmd or any(f"{m} " in f"{cmd} " for m in marks))]
-        if not left:
-            return
-        if time.monotonic() > deadline:
-            pytest.fail(f"processes of {run} left behind: {left}")
-        time.sleep(0.2)
+    marks = run_endpoints(run_dir)
+
+    def left() -> list[tuple[int, str]]:
+        return [(p.pid, p.cmdline) for p in live_processes()
+                if any(word in p.cmdline for word in ("arducopter", "bin/px4", "swarm.cli"))
+                and (run in p.cwd or run in p.cmdline or marks.intersection(p.argv))]
+
+    wait_none_left(left, f"processes of {run}", timeout_s=timeout_s, poll_s=0.2)
 
 
 def assert_flight_ok(code: int, verdict: dict[str, Any], scenario_r_h_m: float = 0.6) -> None:
@@ -203,20 +173,6 @@ def child_argv(run: Path, name: str) -> list[str] | None:
         return None
     first = log.read_text(errors="replace").split("\n", 1)[0]
     return first[2:].split() if first.startswith("$ ") else None
-
-
-def pid_of(argv: list[str]) -> int | None:
-    """The pid of the process running exactly ``argv``."""
-    want = " ".join(argv)
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                cmd = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode().strip()
-            except OSError:
-                continue
-            if cmd == want:
-                return int(entry.name)
-    return None
 
 
 class Observer:

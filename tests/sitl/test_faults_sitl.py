@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _procs import pid_of
 from _sitl import (
     BIN,
     SITL_MARKS,
@@ -26,7 +27,6 @@ from _sitl import (
     child_argv,
     free_instances,
     no_process_left,
-    pid_of,
     stop_group,
     swarm_argv,
     wait_for,

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _procs import pid_of
 from _sitl import (
     PX4_DIR,
     PX4_MARKS,
@@ -32,7 +33,6 @@ from _sitl import (
     assert_flight_ok,
     child_argv,
     no_process_left,
-    pid_of,
     run_up,
     stop_group,
     swarm_argv,

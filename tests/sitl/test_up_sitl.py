@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 import pytest
+from _procs import live_processes
 
 BIN = os.environ.get("SWARM_SITL_ARDUCOPTER", "")
 pytestmark = [
@@ -36,19 +37,7 @@ def _run_processes(run_dir: Path) -> list[tuple[int, str]]:
     """(pid, command line) of every live process whose command line names ``run_dir``:
     the SITL (their --defaults file is in it), the agents, bridges, tags and recorder."""
     needle = str(run_dir)
-    out = []
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            cmd = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-            state = next((ln for ln in (entry / "status").read_text().splitlines()
-                          if ln.startswith("State:")), "")
-        except OSError:
-            continue
-        if needle in cmd and "zombie" not in state:
-            out.append((int(entry.name), cmd.strip()))
-    return out
+    return [(p.pid, p.cmdline) for p in live_processes() if needle in p.cmdline]
 
 
 @contextlib.contextmanager
