@@ -12,7 +12,8 @@ Figures (printed, never asserted in tests):
   growth of the cost per agent-step from n = 100 to n = 1000;
 - :meth:`swarm.clock.SenderClocks.observe` (an agent calls it per message) in ns per call,
   on a 50 Hz stream with 1-5 ms delays and a stall now and then, for a sender clock at
-  rate 1 and at rate 0.5 (``swarm up --speed 0.5``'s vehicles).
+  rate 1 and at rate 0.5 (``swarm up --speed 0.5``'s vehicles); wall time (best and
+  median of repeats) and the thread's CPU time (best).
 
 Timing lives here, not in the pure modules.
 """
@@ -183,16 +184,19 @@ def bench_clock(
     out = []
     for rate in rates:
         stream = _clock_stream(n, rate)
-        per = []
+        per, cpu = [], []
         for _ in range(3 if quick else 5):
             clocks = SenderClocks()
             observe = clocks.observe
-            t0 = time.perf_counter_ns()
+            t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
             for t_send_ns, t_recv_ns in stream:
                 observe("uav2", t_send_ns, t_recv_ns)
             per.append((time.perf_counter_ns() - t0) / n)
+            cpu.append((time.thread_time_ns() - c0) / n)
+        # the thread's CPU time too: on a machine shared with flights the wall time of
+        # a batch counts the time the scheduler gave to others
         out.append({"rate": rate, "samples": n, "observe_ns": min(per),
-                    "observe_median_ns": statistics.median(per)})
+                    "observe_median_ns": statistics.median(per), "observe_cpu_ns": min(cpu)})
     return out
 
 
@@ -235,10 +239,10 @@ def _print_table(res: dict[str, Any]) -> None:
     if g is not None:
         print(f"  cost per agent-step, n=1000 vs n=100: {g:.2f}x (target <= 1.5x)")
     if res.get("clock"):
-        print("SenderClocks.observe per message (ns, best / median of repeats)")
+        print("SenderClocks.observe per message (ns, best / median of repeats; best CPU)")
         for r in res["clock"]:
             print(f"  rate {r['rate']:>4}  {r['observe_ns']:.0f} / {r['observe_median_ns']:.0f}"
-                  f"  ({r['samples']} samples)")
+                  f"; CPU {r['observe_cpu_ns']:.0f}  ({r['samples']} samples)")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

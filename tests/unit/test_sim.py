@@ -281,7 +281,8 @@ def test_bench_core_reports_every_figure(capsys):
     rows = bench.bench_sim([4], quick=True)
     assert rows[0]["n"] == 4 and rows[0]["agent_steps_per_s"] > 0
     clock = bench.bench_clock([0.5], quick=True)
-    assert clock[0]["rate"] == 0.5 and clock[0]["observe_ns"] > 0 and clock[0]["samples"] > 0
+    assert clock[0]["rate"] == 0.5 and clock[0]["samples"] > 0
+    assert clock[0]["observe_ns"] > 0 and clock[0]["observe_cpu_ns"] > 0
     bench._print_table({"control": ctl, "sim": rows, "sim_cost_growth_100_to_1000": None,
                         "clock": clock})
     out = capsys.readouterr().out
