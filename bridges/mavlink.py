@@ -21,11 +21,16 @@ the MAV_RESULT and the autopilot's last STATUSTEXT):
    reports them), stream setpoints (> 2 Hz) for >= 1.2 s, OFFBOARD (custom main mode 6),
    arm (a denial retried for PX4_ARM_RETRY_S), climb by velocity to ``--takeoff``, the
    scenario's yaw held.
-4. Streaming: SET_POSITION_TARGET_LOCAL_NED in MAV_FRAME_LOCAL_NED at ``--rate`` Hz on a
-   deadline schedule, from the latest ``cmd``: ENU -> NED (north = y, east = x, down =
-   -z) with a held yaw (type_mask 0x09C7, yaw_ned = pi/2 - the scenario's yaw) or
-   velocity only (``--yaw-mode ignore``, 0x0DC7). The command's yaw rate is not used: the
-   cameras' sectors are fixed to the body, so the heading is held.
+4. Streaming: SET_POSITION_TARGET_LOCAL_NED in MAV_FRAME_LOCAL_NED, each new ``cmd``
+   sent at once (the bus callback wakes the loop), and at ``--rate`` Hz on a deadline
+   schedule from the latest ``cmd`` while none comes (the watchdog's zero velocity, PX4's
+   > 2 Hz stream). Why at once: a stream that samples the latest ``cmd`` at 10 Hz holds
+   each command 0-100 ms (and the loop used to take it up a wake-up late, up to another
+   period), which on a 16-UAV chain added 0.15-0.2 s of loop delay and broke its links.
+   ENU -> NED (north = y, east = x, down = -z) with a held yaw (type_mask 0x09C7,
+   yaw_ned = pi/2 - the scenario's yaw) or velocity only (``--yaw-mode ignore``, 0x0DC7).
+   The command's yaw rate is not used: the cameras' sectors are fixed to the body, so the
+   heading is held.
 
 Watchdog (monotonic clock of this process, from each ``cmd``'s arrival): a ``cmd`` older
 than ``--cmd-timeout`` (0.5 s), or the agent's liveliness token gone -> zero velocity
@@ -60,9 +65,11 @@ do not parse are counted in ``malformed``. Neither ever stops the bridge.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import queue
 import select
+import socket
 import sys
 import threading
 import time
@@ -198,6 +205,11 @@ class MavlinkBridge:
         self.cfg = config
         self.publish_state = publish_state
         self.inbox: queue.SimpleQueue[tuple[str, Any, float]] = queue.SimpleQueue()
+        # the bus callbacks wake the loop through this pair (a byte per event), so that
+        # a cmd goes to the autopilot when it arrives, not at the next poll timeout
+        self._wake_rx, self._wake_tx = socket.socketpair()
+        self._wake_rx.setblocking(False)
+        self._wake_tx.setblocking(False)
         try:
             self.conn = mavutil.mavlink_connection(
                 config.url, source_system=config.source_system,
@@ -232,25 +244,38 @@ class MavlinkBridge:
 
     # ------------------------------------------------------------ bus entry points
     def on_cmd(self, msg: Any) -> None:
-        self.inbox.put(("cmd", msg, time.monotonic()))
+        self._post(("cmd", msg, time.monotonic()))
 
     def on_alive(self, alive: bool) -> None:
-        self.inbox.put(("alive", alive, time.monotonic()))
+        self._post(("alive", alive, time.monotonic()))
 
     def on_control(self, msg: Any) -> None:
-        self.inbox.put(("ctl", msg, time.monotonic()))
+        self._post(("ctl", msg, time.monotonic()))
 
-    def _drain_inbox(self) -> None:
+    def _post(self, event: tuple[str, Any, float]) -> None:
+        """Into the inbox, and wake the loop (a full socket buffer means a wake-up is
+        already pending; a closed one, that the bridge is going)."""
+        self.inbox.put(event)
+        with contextlib.suppress(OSError):
+            self._wake_tx.send(b"\0")
+
+    def _drain_inbox(self) -> bool:
+        """Apply the bus events; True when a new ``cmd`` for this vehicle came."""
+        with contextlib.suppress(OSError):
+            while self._wake_rx.recv(4096):
+                pass
+        new_cmd = False
         while True:
             try:
                 kind, item, mono = self.inbox.get_nowait()
             except queue.Empty:
-                return
+                return new_cmd
             if kind == "cmd":
                 if item.agent != self.cfg.agent_id:
                     continue
                 vel = tuple(float(c) for c in item.vel_mps)
                 self.guard.on_cmd(vel, mono)  # type: ignore[arg-type]
+                new_cmd = True
             elif kind == "alive":
                 self.guard.on_alive(bool(item), mono)
             elif kind == "ctl" and item.target in ("*", self.cfg.agent_id):
@@ -290,7 +315,7 @@ class MavlinkBridge:
         if timeout_s > 0:
             if fd is not None:
                 try:
-                    select.select([fd], [], [], timeout_s)
+                    select.select([fd, self._wake_rx], [], [], timeout_s)
                 except (OSError, ValueError):
                     time.sleep(min(timeout_s, 0.001))
             else:
@@ -399,10 +424,13 @@ class MavlinkBridge:
         self._task = self.sequencer.start_up()
         while not stop.is_set():
             now = time.monotonic()
-            if self.streaming and now >= next_sp:
+            # the bus's events first: a cmd that arrived is the setpoint sent now
+            new_cmd = self._drain_inbox()
+            if self.streaming and (new_cmd or now >= next_sp):
                 # deadline schedule: the k-th setpoint is due at t0 + k*period; if we fell
-                # more than a period behind, resynchronise instead of bursting
-                next_sp += period
+                # more than a period behind, resynchronise instead of bursting; a new cmd
+                # is sent at once and the stream resumes a period after it
+                next_sp = now + period if new_cmd else next_sp + period
                 if next_sp < now:
                     next_sp = now + period
                 vel = self.current_velocity(now)
@@ -424,7 +452,6 @@ class MavlinkBridge:
                     self.publish_state(self.vehicle_state(state_seq))
                 except ValueError as err:  # a telemetry value the schema refuses
                     log.warning("%s: state not published: %s", self.cfg.agent_id, err)
-            self._drain_inbox()
             self._resume("_task")
             self._resume("_side_task")
             wake = min(next_sp if self.streaming else now + _IDLE_WAIT_S, next_hb,
@@ -439,6 +466,8 @@ class MavlinkBridge:
             self.conn.close()
         except OSError:
             pass
+        self._wake_rx.close()
+        self._wake_tx.close()
 
 
 # ---------------------------------------------------------------- CLI
@@ -461,7 +490,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--arm", action="store_true", help="set GUIDED/OFFBOARD and arm")
     p.add_argument("--takeoff", type=float, metavar="ALT_M", help="take off to ALT_M (needs --arm)")
     p.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing key (32 bytes)")
-    p.add_argument("--rate", type=float, default=20.0, help="setpoint rate, Hz (>= 10)")
+    p.add_argument("--rate", type=float, default=20.0,
+                   help="setpoint rate while no new cmd comes, Hz (>= 10; each new cmd is "
+                   "sent at once)")
     p.add_argument("--state-hz", type=float, default=10.0,
                    help="VehicleState publishing rate, Hz (default 10)")
     p.add_argument("--telemetry-hz", type=float, default=10.0,

@@ -272,3 +272,46 @@ def test_lost_takeoff_ack_does_not_fail_the_takeoff(tmp_path: Path, zenoh_endpoi
         finally:
             relay.close()
             token.undeclare()
+
+
+def test_each_cmd_reaches_the_autopilot_at_once(tmp_path: Path, zenoh_endpoint: str) -> None:
+    """A new cmd is a setpoint at once, whatever ``--rate`` (the stream only fills gaps).
+
+    At ``--rate 10`` (what ``swarm up`` gives the bridges of 8 UAVs and more) the bridge
+    used to sample the latest cmd every 100 ms, a wake-up late: commands reached the
+    autopilot 0-200 ms after they were sent and most of a 50 Hz agent's never did, which
+    broke a 16-UAV line's links. Here 30 cmds, each with its own velocity, 40 ms apart:
+    each must arrive at the vehicle as a setpoint of its own, soon after it was put."""
+    base = free_udp_base(1)
+    watch = StateWatch()
+    with procs() as ps, Bus.open(BusOptions(listen=(zenoh_endpoint,))) as bus:
+        bus.subscribe(agent_key("paper", "uav1", "state"), VehicleState, watch)
+        token = bus.liveliness_token(alive_key("paper", "uav1"))
+        veh, trace = _vehicles(tmp_path, base, "--no-uwb")
+        ps.append(veh)
+        ps.append(Proc(tmp_path, "bridge", "bridges.mavlink", "--id", "uav1", "--mavlink",
+                       f"udpout:127.0.0.1:{base}", "--rate", "10", "--speed", str(SPEED),
+                       "--heartbeat-timeout", "5", "--connect", zenoh_endpoint, "--arm",
+                       "--takeoff", "5"))
+        watch.wait(lambda m: m.armed and m.local_pos_m is not None and m.local_pos_m[2] > 4.7,
+                   20, "take-off to 5 m")
+        pub = bus.publisher(agent_key("paper", "uav1", "cmd"), reliable=True)
+        sent: dict[float, int] = {}  # east velocity -> monotonic ns of the put
+        for k in range(30):
+            east = round(0.2 + 0.01 * k, 4)
+            sent[east] = time.monotonic_ns()
+            _cmd(pub, "uav1", k + 1, (east, 0.0, 0.0))
+            time.sleep(0.04)  # the agent's rate (25 Hz here), not a synchronisation
+        last = max(sent)
+        trace.wait(lambda r: r["vel_ned"][1] == pytest.approx(last), 5, "sp", 0)
+        arrived: dict[float, int] = {}
+        for r in trace.records("sp", 0):
+            east = round(r["vel_ned"][1], 4)
+            if east in sent and east not in arrived:
+                arrived[east] = r["t_ns"]
+        missing = sorted(set(sent) - set(arrived))
+        assert not missing, f"cmds never sent as setpoints (east m/s): {missing}"
+        # both clocks are this machine's CLOCK_MONOTONIC; 10 Hz sampling took 0-200 ms
+        lags_ms = sorted((arrived[e] - sent[e]) / 1e6 for e in sent)
+        assert lags_ms[len(lags_ms) // 2] < 30.0, lags_ms
+        del token
