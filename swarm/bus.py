@@ -64,6 +64,8 @@ __all__ = [
     "Bus",
     "BusError",
     "BusOptions",
+    "Demux",
+    "DemuxHandle",
     "LivelinessToken",
     "Publisher",
     "Subscription",
@@ -346,6 +348,118 @@ class LivelinessToken(_Declared):
         self.key = key
 
 
+class DemuxHandle:
+    """One handler of a :class:`Demux` subscription; :meth:`undeclare` removes it (the
+    zenoh subscription goes with its last handler). Idempotent."""
+
+    def __init__(self, demux: Demux, entry: _DemuxEntry, handler: Callable[..., object]) -> None:
+        self._demux = demux
+        self._entry: _DemuxEntry | None = entry
+        self._handler = handler
+        self.key_expr = entry.key_expr
+
+    def undeclare(self) -> None:
+        entry, self._entry = self._entry, None
+        if entry is not None:
+            self._demux._remove(entry, self._handler)
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.undeclare()
+
+
+@dataclass
+class _DemuxEntry:
+    key_expr: str
+    handlers: tuple[Callable[..., object], ...] = ()
+    sub: Subscription | None = None
+
+
+class Demux:
+    """One zenoh subscription per key expression for any number of local handlers.
+
+    Several agents in one host process (``swarm agent --ids``) subscribe the same keys:
+    the ground's ``ctl``, every agent's ``state`` (the collision gates), the poses of
+    shared neighbours and collision candidates. zenoh-python's cost is per delivered
+    sample and per subscription (a callback into Python, a payload copy, for typed keys a
+    decode), so K subscriptions on one key cost K times one. A demux keeps one
+    subscription per distinct ``key_expr`` (and message type) and hands each sample to
+    its handlers in Python, one after another in zenoh's thread: a typed sample is decoded
+    once and the same (immutable) message goes to every handler.
+
+    The handler tuple is replaced, never mutated, so a sample in flight is delivered to
+    the handlers of the moment it arrived (a handler removed meanwhile may get that one
+    more sample). A handler's exception is counted on the bus (:meth:`Bus.callback_error_counts`)
+    and does not keep the sample from the others. (Un)declaring the zenoh subscription
+    happens outside the demux's lock: zenoh may wait there for a running callback.
+    """
+
+    def __init__(self, bus: Bus) -> None:
+        self._bus = bus
+        self._lock = threading.Lock()
+        self._entries: dict[tuple[str, Any], _DemuxEntry] = {}
+
+    def subscribe(self, key_expr: str, msg_type: type[msgspec.Struct] | None,
+                  callback: Callable[[str, Any], object]) -> DemuxHandle:
+        """As :meth:`Bus.subscribe` (validated messages), shared per (key_expr, type)."""
+        return self._add(("typed", key_expr, msg_type), key_expr, callback,
+                         lambda fan: self._bus.subscribe(key_expr, msg_type, fan))
+
+    def subscribe_raw(self, key_expr: str, callback: Callable[[str, bytes], object]) -> DemuxHandle:
+        """As :meth:`Bus.subscribe_raw` (payload bytes), shared per key_expr."""
+        return self._add(("raw", key_expr), key_expr, callback,
+                         lambda fan: self._bus.subscribe_raw(key_expr, fan))
+
+    def subscription_count(self) -> int:
+        """zenoh subscriptions this demux holds (distinct keys with a handler)."""
+        with self._lock:
+            return sum(1 for e in self._entries.values() if e.handlers)
+
+    def _add(self, ident: tuple[str, Any], key_expr: str, callback: Callable[..., object],
+             declare: Callable[[Callable[[str, Any], None]], Subscription]) -> DemuxHandle:
+        with self._lock:
+            entry = self._entries.get(ident)
+            fresh = entry is None
+            if entry is None:
+                entry = self._entries[ident] = _DemuxEntry(key_expr)
+            entry.handlers = (*entry.handlers, callback)
+        if fresh:
+            try:
+                sub = declare(lambda key, item: self._fan(entry, key, item))
+            except BaseException:
+                with self._lock:
+                    self._entries.pop(ident, None)
+                raise
+            with self._lock:
+                entry.sub = sub
+        return DemuxHandle(self, entry, callback)
+
+    def _fan(self, entry: _DemuxEntry, key: str, item: Any) -> None:
+        for handler in entry.handlers:
+            try:
+                handler(key, item)
+            except Exception:  # one handler's bug must not starve the others
+                self._bus._count_callback_error(key)
+
+    def _remove(self, entry: _DemuxEntry, handler: Callable[..., object]) -> None:
+        sub = None
+        with self._lock:
+            handlers = list(entry.handlers)
+            if handler in handlers:
+                handlers.remove(handler)
+            entry.handlers = tuple(handlers)
+            if not handlers:
+                for ident, e in list(self._entries.items()):
+                    if e is entry:
+                        del self._entries[ident]
+                sub, entry.sub = entry.sub, None
+        if sub is not None:
+            sub.undeclare()
+
+
+
 class Bus:
     """One zenoh session (a context manager): typed pub/sub, liveliness, clean close.
 
@@ -370,6 +484,7 @@ class Bus:
         self._callback_errors: dict[str, int] = {}
         self._last_log: dict[str, float] = {}
         self._closed = False
+        self._demux: Demux | None = None
 
     @classmethod
     def open(cls, opts: BusOptions | None = None) -> Bus:
@@ -585,6 +700,15 @@ class Bus:
         sub = Subscription(self, key_expr, inner)
         self._track(sub)
         return sub
+
+    @property
+    def demux(self) -> Demux:
+        """This session's :class:`Demux` (created on first use): the subscriptions that
+        several users of one shared session (an agent host) make alike."""
+        with self._lock:
+            if self._demux is None:
+                self._demux = Demux(self)
+            return self._demux
 
     # ---- liveliness ----
     def liveliness_token(self, key: str) -> LivelinessToken:

@@ -90,7 +90,9 @@ class AgentRuntime:
     all on one shared :class:`swarm.bus.Bus` (``bus=``, an agent host: ``swarm agent
     --ids``). A shared bus is the host's: the runtime neither opens nor closes it and
     undeclares only its own publishers, subscriptions and token. Each runtime logs as
-    ``swarm.agent.<id>`` (:func:`agent_logger`).
+    ``swarm.agent.<id>`` (:func:`agent_logger`). On a shared bus the subscriptions go
+    through the bus's :class:`swarm.bus.Demux`: one zenoh subscription per key for all
+    the host's runtimes, each sample handed to each of its subscribers in Python.
 
     **Threads.**
 
@@ -186,6 +188,7 @@ class AgentRuntime:
         self._typed_keys = {keys.ctl_key(cfg.swarm), self._own_state_key,
                             keys.agent_key(cfg.swarm, agent_id, "uwb"), *self._state_agents}
         self._bus: Any = None
+        self._sub: Any = None  # the bus, or on a shared bus its demux (see _open)
         self._pubs: list[Any] = []
         self._subs: list[Any] = []
         self._gated: dict[str, Any] = {}
@@ -232,14 +235,18 @@ class AgentRuntime:
                                          reliable=False)
         self._pubs = [self._pub_cmd, self._pub_pose, self._pub_status]
         subs = self._subs
-        subs.append(bus.subscribe(keys.ctl_key(sw), Control, self.on_ctl))
+        # On a shared bus (a host) the subscriptions go through its demux: one zenoh
+        # subscription per key for all the host's agents (the ctl, every state, shared
+        # neighbours' poses), each sample handed to each of them in Python.
+        sub = self._sub = bus.demux if self._shared_bus is not None else bus
+        subs.append(sub.subscribe(keys.ctl_key(sw), Control, self.on_ctl))
         if self._gate is None:
-            subs.append(bus.subscribe(self._own_state_key, VehicleState, self.on_state))
+            subs.append(sub.subscribe(self._own_state_key, VehicleState, self.on_state))
         else:
-            subs.append(bus.subscribe(keys.kind_glob(sw, "state"), VehicleState,
+            subs.append(sub.subscribe(keys.kind_glob(sw, "state"), VehicleState,
                                       self.on_any_state))
         if cfg.position_source == "uwb":
-            subs.append(bus.subscribe(keys.agent_key(sw, self.agent_id, "uwb"), Uwb,
+            subs.append(sub.subscribe(keys.agent_key(sw, self.agent_id, "uwb"), Uwb,
                                       self.on_own))
         subs.append(bus.subscribe_liveliness(keys.process_alive_key(sw, self.agent_id, "bridge"),
                                              self.on_bridge))
@@ -248,9 +255,9 @@ class AgentRuntime:
         gate = self._gate
         for j in cfg.subscribed_ids:
             if gate is None or j not in gate.candidates:
-                subs.append(bus.subscribe_raw(keys.agent_key(sw, j, "pose"), self.on_pose))
+                subs.append(sub.subscribe_raw(keys.agent_key(sw, j, "pose"), self.on_pose))
         for w in cfg.watchers:
-            subs.append(bus.subscribe_raw(keys.agent_key(sw, w, "cmd"), self.on_watcher_cmd))
+            subs.append(sub.subscribe_raw(keys.agent_key(sw, w, "cmd"), self.on_watcher_cmd))
         if gate is not None:
             self._regate(time.monotonic_ns())
         # The first pose and cmd of a (re)started agent must not fall into the gap while
@@ -485,7 +492,7 @@ class AgentRuntime:
             needed = gate.needed(now_ns)
         gated, sw = self._gated, self.config.swarm
         for j in needed - gated.keys():
-            gated[j] = self._bus.subscribe_raw(keys.agent_key(sw, j, "pose"), self.on_pose)
+            gated[j] = self._sub.subscribe_raw(keys.agent_key(sw, j, "pose"), self.on_pose)
         for j in gated.keys() - needed:
             gated.pop(j).undeclare()
 

@@ -410,3 +410,40 @@ def test_wait_settled_returns_once_gossip_has_connected_a_joiner_to_the_mesh(
             assert inbox.get(timeout=WAIT_S)[1].seq == 0
         with pytest.raises(BusError, match="closed"):
             c.wait_settled()
+
+
+def test_demux_one_subscription_for_many_handlers(pair: tuple[Bus, Bus]) -> None:
+    """An agent host's demux: one zenoh subscription per key, each sample decoded once
+    and handed to every handler (the same message object), a failing handler counted
+    without starving the others, the subscription gone with its last handler."""
+    a, b = pair
+    demux = b.demux
+    assert b.demux is demux
+    key = keys.agent_key(SWARM, "uav1", "pose")
+    got: dict[str, queue.Queue[object]] = {n: queue.Queue() for n in ("x", "y", "raw")}
+
+    def broken(_key: str, _msg: Pose) -> None:
+        raise RuntimeError("bug in one agent")
+
+    hx = demux.subscribe(key, Pose, lambda _k, m: got["x"].put(m))
+    demux.subscribe(key, Pose, broken)
+    hy = demux.subscribe(key, Pose, lambda _k, m: got["y"].put(m))
+    hraw = demux.subscribe_raw(key, lambda _k, p: got["raw"].put(p))
+    assert demux.subscription_count() == 2  # the typed one and the raw one
+    pub = a.publisher(key)
+    _sync(a, b)
+    pub.put(_pose(seq=1))
+    mx, my = got["x"].get(timeout=WAIT_S), got["y"].get(timeout=WAIT_S)
+    assert mx == _pose(seq=1) and my is mx  # decoded once for both
+    assert got["raw"].get(timeout=WAIT_S) == encode(_pose(seq=1))
+    assert b.callback_error_counts() == {key: 1}
+    hx.undeclare()
+    hx.undeclare()  # idempotent
+    pub.put(_pose(seq=2))
+    assert got["y"].get(timeout=WAIT_S).seq == 2
+    assert got["raw"].get(timeout=WAIT_S) == encode(_pose(seq=2))
+    assert got["x"].empty()
+    hraw.undeclare()
+    assert demux.subscription_count() == 1
+    hy.undeclare()
+    assert demux.subscription_count() == 1  # ``broken`` still holds the typed one
