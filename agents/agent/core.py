@@ -54,9 +54,18 @@ Rules the core implements (documented here once; tests in tests/unit/test_daemon
   neighbours.
 - **Leader reference time** is reconstructible from recorded data: the first own sample
   stepped after the ``start`` Control is the reference origin, ``t_ref_s = (t_ns −
-  t0_ns) / 1e9`` with both from the samples' own clock. ``t0_ns`` is the ``src_t_ns`` of
-  the agent's first ``cmd`` with ``mode != "idle"`` and ``src_t_ns != 0`` (after start a
-  stepped cmd is never idle); it is also reported in the log line at start.
+  t0_ns) / 1e9`` with both from the samples' own clock. **The reference stands still
+  while the agent holds**: the origin moves on by every interval between stepped samples
+  that followed a step that did not track, and by what exceeds ``stale_s`` of one that
+  did (a gap that long was a hold whether or not a step said so). A leader that held
+  then resumes its reference where it stopped and the swarm flies the trajectory it was
+  flying, late, instead of one that the held time skipped ahead to (after a 12 s hold
+  the leader of a 16-UAV line resumed at another phase of its cosine, going the other
+  way, and the tail's links broke 10 s later). Every cmd carries the origin its step
+  used (``ref_t0_ns``), so replay rebuilds the pauses. Until the first pause ``t0_ns``
+  is the ``src_t_ns`` of the agent's first ``cmd`` with ``mode != "idle"`` and
+  ``src_t_ns != 0`` (after start a stepped cmd is never idle); it is also reported in
+  the log line at start.
 - **Own bridge.** Once this agent has seen its MAVLink bridge's liveliness token
   (``process_alive_key(s, me, "bridge")``), losing it holds the agent (reason ``own
   bridge gone``) until it returns: nothing carries its commands to the autopilot, which
@@ -400,6 +409,8 @@ class AgentCore:
             # it waited (a backlog, a starved thread): the vehicle is no longer there
             problems.insert(0, f"own position {own_age_ns / 1e9:.2f} s old (waited)")
         reason = self._hold_reason(problems, (x, y), nbr_m, mono_ns)
+        if self.start_t0_ns is not None and self._last_t_ns is not None:
+            self.start_t0_ns += self._paused_ns(t_ns - self._last_t_ns)
         self._take_origin(t_ns)
         t_ref_s = (t_ns - self.start_t0_ns) / 1e9 if self.start_t0_ns is not None else 0.0
 
@@ -425,6 +436,15 @@ class AgentCore:
             out_reason = f"{out_reason}; {reason}"  # say what would hold it once started
         self._last_mode, self._last_reason = mode, out_reason
         return self._step_output(result, t_ns, z, nbr_seq, wall_ns, own_age_ns=own_age_ns)
+
+    def _paused_ns(self, dt_ns: int) -> int:
+        """How much of the ``dt_ns`` since the previous stepped sample the leader
+        reference stood still: all of it after a step (or a timer's zero cmd) that did
+        not track, what exceeds ``stale_s`` after one that did. Causal: this step's
+        reference is known before its mode is."""
+        if self._last_mode == "track":
+            return max(0, dt_ns - self._stale_ns)
+        return dt_ns
 
     def _fresh_neighbours(
         self, mono_ns: int

@@ -658,3 +658,42 @@ def test_own_bridge_gone_holds_until_it_returns(scenario):
     assert core.status(31 * MS, 0).hold_reason == "own bridge gone"
     core.handle("bridge", bridge_key, True, 32 * MS, 0)
     assert own(core, 3, 40 * MS, 4.5, 1.0).cmd.mode == "track"
+
+
+def test_the_reference_stands_still_while_the_agent_holds(scenario):
+    """The leader's t_ref (src_t_ns − ref_t0_ns) advances while it tracks, stands still
+    from the first step after it began to hold (a hold Control here) until it tracks
+    again, and advances by at most stale_s over a gap in its own samples: it resumes the
+    trajectory where it stopped."""
+    core = make_core(scenario, "uav1")
+    stale_ns = round(core.config.stale_s * 1e9)
+    core.boot(0)
+    core.handle("ctl", CTL, ctl("start"), 0, 0)
+    seq = 0
+
+    def step(mono):
+        nonlocal seq
+        feed_all_neighbours(core, scenario, mono, seq=seq)
+        out = own(core, seq, mono, *scenario.agents[0].start_pos_m[:2])
+        seq += 1
+        return out.cmd, (out.cmd.src_t_ns - out.cmd.ref_t0_ns) / S
+
+    period = 20 * MS
+    for k in range(50):
+        cmd, t_ref = step(k * period)
+        assert cmd.mode == "track", cmd.reason
+        assert t_ref == pytest.approx(k * period / S)
+    core.handle("ctl", CTL, ctl("hold", seq=1), 50 * period, 0)
+    for k in range(50, 150):
+        cmd, held_ref = step(k * period)
+        assert cmd.mode == "hold"
+        assert held_ref == pytest.approx(50 * period / S)  # one interval after the last track
+    core.handle("ctl", CTL, ctl("resume", seq=2), 150 * period, 0)
+    cmd, t_ref = step(150 * period)
+    assert cmd.mode == "track" and t_ref == pytest.approx(50 * period / S)
+    cmd, t_ref = step(151 * period)
+    assert t_ref == pytest.approx(51 * period / S)
+    # a gap of 3 x stale_s in the own samples, tracking on either side
+    gap_mono = 151 * period + 3 * stale_ns
+    cmd, t_ref = step(gap_mono)
+    assert t_ref == pytest.approx((51 * period + stale_ns) / S)
