@@ -233,6 +233,14 @@ class Px4Sih(Backend):
     ports_text = ("their UDP ports 18570/14580/19450 + N (PX4's) or 14600/19410 + N "
                   "(the bridge's and the tags')")
     ready_what = "did not finish its start-up script"
+    #: With PX4's positions the agents take PX4's velocity too (EKF2's, from the same
+    #: estimator, LOCAL_POSITION_NED). PX4's velocity loop flies EKF2's velocity, so the
+    #: true drift that leaves is invisible in EKF2's position, and the position filter's
+    #: derivative of EKF2's position (whose 0.07-0.09 m error changes in about 1 s) fed
+    #: the look-ahead that error's rate as well: in the batch simulator fed the errors
+    #: recorded on SIH, uav3>uav4 kept +0.17-0.28 m (truth) with the filter's velocity,
+    #: +0.24-0.35 m with PX4's (README "Flying PX4 SITL").
+    velocity_source = "autopilot"
 
     def __init__(self, px4_dir: Path | None = None) -> None:
         self.px4_dir = px4_dir

@@ -461,6 +461,10 @@ class Backend(abc.ABC):
     lock_prefix: str = "instance"
     ports_text: str = _ARDU_PORTS_TEXT
     ready_what: str = "did not come up"
+    #: the agents' own velocity for the look-ahead when they fly on this autopilot's
+    #: positions (``swarm agent --velocity-source``): the position filter's here
+    #: (ArduCopter SITL's flights were measured with it)
+    velocity_source: str = "filter"
 
     @abc.abstractmethod
     def instance_ports(self, instance: int) -> tuple[tuple[int, ...], tuple[int, ...]]:

@@ -11,7 +11,8 @@ from its first message), ``--topics GLOB`` (repeatable; fnmatch on the key) sele
 the daemon builds it, from :func:`swarm.plan.plan_for`) on that agent's recorded
 inputs, one step per recorded control-step command (``cmd.src_t_ns != 0``; the daemon's
 timer holds carry 0 and are skipped): the own position sample with ``t_ns ==
-cmd.src_t_ns`` (``uwb``, or the ``state``'s ``scenario_pos_m``), the neighbour poses named
+cmd.src_t_ns`` (``uwb``, or the ``state``'s ``scenario_pos_m``, and its ``local_vel_mps``
+when ``cmd.own_vel`` is ``autopilot``), the neighbour poses named
 by ``cmd.nbr_seq`` (the own id in it names the VehicleState whose yaw was used),
 started = ``cmd.mode != "idle"``, the hold reason when ``cmd.mode == "hold"``, and the
 leader's reference time from the first non-idle step (the daemon's rule). It reports the
@@ -215,6 +216,8 @@ def verify(rec: Recording, scenario: Scenario) -> VerifyReport:
         states = data.get((agent, "state"), [])
         state_pos = {(m.t_ns if m.pos_t_ns is None else m.pos_t_ns): m.scenario_pos_m
                      for m in states if m.scenario_pos_m is not None}
+        state_vel = {(m.t_ns if m.pos_t_ns is None else m.pos_t_ns): m.local_vel_mps
+                     for m in states if m.scenario_pos_m is not None}
         state_yaw = {m.seq: m.yaw_rad for m in states}
         poses: dict[str, dict[int, Any]] = {}
         agent_plan = plan_for(scenario, agent)
@@ -227,8 +230,11 @@ def verify(rec: Recording, scenario: Scenario) -> VerifyReport:
                 t0_ns = None
             prev_seq = cmd.seq
             own = uwb.get(cmd.src_t_ns)
+            own_vel = None
             if own is None:
                 own = state_pos.get(cmd.src_t_ns)
+                if cmd.own_vel == "autopilot":
+                    own_vel = state_vel.get(cmd.src_t_ns)
             if own is None:
                 res.skipped += 1
                 res.problems.append(f"cmd seq {cmd.seq}: no own sample with t_ns {cmd.src_t_ns}")
@@ -263,7 +269,8 @@ def verify(rec: Recording, scenario: Scenario) -> VerifyReport:
             result = ctrl.step(t_ns=cmd.src_t_ns, own_pos_m=(own[0], own[1]), neighbours_m=nbrs,
                                yaw_rad=yaw, started=started,
                                hold_reason=(cmd.reason if cmd.mode == "hold" else None),
-                               t_ref_s=t_ref_s, neighbour_vel_mps=nbr_v)
+                               t_ref_s=t_ref_s, neighbour_vel_mps=nbr_v,
+                               own_vel_mps=None if own_vel is None else own_vel[:2])
             if missing:
                 res.skipped += 1  # stepped (the filter must advance) but not comparable
                 continue

@@ -160,6 +160,9 @@ class VelocityCmd(_Base, frozen=True, forbid_unknown_fields=True, kw_only=True):
     ref_t0_ns: origin of the leader reference on the own samples' clock (``t_ref = (src_t_ns
     - ref_t0_ns) / 1e9``), set on every control step after ``start``; it survives a restart
     of the agent (the daemon's state file), so replay need not guess it.
+    own_vel: the own velocity the step's look-ahead used: ``filter`` (the position
+    filter's) or ``autopilot`` (``VehicleState.local_vel_mps`` of the state whose position
+    the step used: ``swarm agent --velocity-source autopilot``).
     """
 
     agent: Id
@@ -172,6 +175,7 @@ class VelocityCmd(_Base, frozen=True, forbid_unknown_fields=True, kw_only=True):
     src_t_ns: TimeNs
     nbr_seq: dict[Id, Seq] = {}
     ref_t0_ns: TimeNs | None = None
+    own_vel: Literal["filter", "autopilot"] = "filter"
 
 
 class VehicleState(_Base, frozen=True, forbid_unknown_fields=True, kw_only=True):

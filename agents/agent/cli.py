@@ -41,6 +41,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="own position from the uwb key, or scenario_pos_m of the bridge's state (default uwb)",
     )
     p.add_argument(
+        "--velocity-source",
+        choices=("filter", "autopilot"),
+        default="filter",
+        help="own velocity for the law's look-ahead: the position filter's (default), or, "
+        "with --position-source mavlink, the autopilot's estimate (the state's "
+        "local_vel_mps, from the same estimator as its position)",
+    )
+    p.add_argument(
         "--stale",
         type=float,
         default=None,
@@ -106,7 +114,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
 
     state_dir = None if args.no_resume else (args.state_dir or default_state_dir())
+    if args.velocity_source == "autopilot" and args.position_source != "mavlink":
+        print("swarm agent: --velocity-source autopilot needs --position-source mavlink "
+              "(the velocity comes with the autopilot's position)", file=sys.stderr)
+        return 2
     kwargs = {"position_source": args.position_source, "stale_s": args.stale,
+              "velocity_source": args.velocity_source,
               "status_hz": args.status_hz, "state_dir": state_dir}
     with stop_on_signals() as stop:
         try:

@@ -147,6 +147,9 @@ class CoreConfig:
     attraction_ids: tuple[str, ...] = ()
     stale_s: float = 0.5
     position_source: str = "uwb"  # "uwb" | "mavlink"
+    # the look-ahead's own velocity: "filter" (from the positions) | "autopilot" (the
+    # state's local_vel_mps, with position_source "mavlink"; README "Flying PX4 SITL")
+    velocity_source: str = "filter"
     hold_rate_hz: float = 10.0
     status_hz: float = 5.0
     altitude_m: float = 0.0
@@ -157,6 +160,11 @@ class CoreConfig:
             raise ValueError(
                 f"position_source must be 'uwb' or 'mavlink', got {self.position_source!r}"
             )
+        if self.velocity_source not in ("filter", "autopilot") or (
+                self.velocity_source == "autopilot" and self.position_source != "mavlink"):
+            raise ValueError(
+                f"velocity_source must be 'filter', or 'autopilot' with position_source "
+                f"'mavlink', got {self.velocity_source!r} with {self.position_source!r}")
         for name in ("stale_s", "hold_rate_hz", "status_hz"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
@@ -304,7 +312,9 @@ class AgentCore:
             t_ns = msg.t_ns if msg.pos_t_ns is None else msg.pos_t_ns
             if self._last_t_ns is not None and t_ns == self._last_t_ns:
                 return None
-            return self._own_sample(key, msg.scenario_pos_m, t_ns, mono_ns, wall_ns)
+            vel = (msg.local_vel_mps if self.config.velocity_source == "autopilot" else None)
+            return self._own_sample(key, msg.scenario_pos_m, t_ns, mono_ns, wall_ns,
+                                    own_vel_mps=vel)
         return None
 
     def on_pose(self, key: str, msg: Pose, mono_ns: int) -> None:
@@ -379,10 +389,12 @@ class AgentCore:
         return self.hold_ctl
 
     def _own_sample(
-        self, key: str, pos_m: Sequence[float], t_ns: int, mono_ns: int, wall_ns: int
+        self, key: str, pos_m: Sequence[float], t_ns: int, mono_ns: int, wall_ns: int,
+        *, own_vel_mps: Sequence[float] | None = None,
     ) -> StepOutput | None:
         """One control step on an own position sample (ENU m, ``t_ns`` on its sender's
-        clock, handled at ``mono_ns``); None when the sample is dropped."""
+        clock, handled at ``mono_ns``); None when the sample is dropped. ``own_vel_mps``:
+        the velocity (ENU m/s) measured with it, for the look-ahead (None: the filter's)."""
         x, y, z = float(pos_m[0]), float(pos_m[1]), float(pos_m[2])
         if abs(x) > PLAUSIBLE_POS_M or abs(y) > PLAUSIBLE_POS_M or abs(z) > PLAUSIBLE_POS_M:
             self.count_invalid(key)
@@ -411,6 +423,7 @@ class AgentCore:
             hold_reason=reason,
             t_ref_s=t_ref_s,
             neighbour_vel_mps=nbr_v,
+            own_vel_mps=None if own_vel_mps is None else own_vel_mps[:2],
         )
         self._last_t_ns = t_ns
         self._last_own_mono_ns = sent_ns
@@ -512,6 +525,7 @@ class AgentCore:
             src_t_ns=t_ns,
             nbr_seq=nbr_seq,
             ref_t0_ns=self.start_t0_ns,
+            own_vel=self.config.velocity_source,  # type: ignore[arg-type]
         )
         self._seq.cmd += 1
         fp, fv = result.filtered_xy_m, result.vel_est_xy_mps

@@ -35,6 +35,7 @@ def core_config(
     position_source: str = "uwb",
     stale_s: float | None = None,
     status_hz: float = 5.0,
+    velocity_source: str = "filter",
 ) -> CoreConfig:
     """The :class:`CoreConfig` of ``agent_id`` in ``scenario`` (stale_s None: the
     scenario's), from its :func:`swarm.plan.plan_for`."""
@@ -50,6 +51,7 @@ def core_config(
         yaw_tolerance_rad=p.yaw_tolerance_rad,
         stale_s=p.stale_s if stale_s is None else stale_s,
         position_source=position_source,
+        velocity_source=velocity_source,
         status_hz=status_hz,
         altitude_m=p.altitude_m,
         watchers=p.watchers,

@@ -144,6 +144,7 @@ class AgentRuntime:
         stale_s: float | None = None,
         status_hz: float = 5.0,
         state_dir: Path | None = None,
+        velocity_source: str = "filter",
     ) -> None:
         """Derive the agent from ``scenario`` (nothing opened yet). ``bus_options``: the
         :class:`swarm.bus.BusOptions` of the runtime's own session; or ``bus``: an open
@@ -154,7 +155,7 @@ class AgentRuntime:
             raise ValueError(f"agent {agent_id}: give bus_options or a shared bus, not "
                              f"{'both' if bus is not None else 'neither'}")
         cfg = core_config(scenario, agent_id, position_source=position_source,
-                          stale_s=stale_s, status_hz=status_hz)
+                          stale_s=stale_s, status_hz=status_hz, velocity_source=velocity_source)
         self.config = cfg
         self.agent_id = agent_id
         self._bus_options = bus_options

@@ -225,6 +225,10 @@ class Planner:
                  "heading_deg": cfg.sitl_heading_deg}))
         self.position_source = cfg.position_source or (
             "mavlink" if self.external or self.sitl else "uwb")
+        # the agents' look-ahead velocity: the SITL backend's choice on its positions
+        self.velocity_source = (self.sitl_backend.velocity_source
+                                if self.sitl_backend is not None
+                                and self.position_source == "mavlink" else "filter")
         self.sitl_lease: InstanceLease | None = None  # while SITL runs
         self.sitl_specs: list[SitlSpec] = []  # one per UAV
 
@@ -358,11 +362,17 @@ class Planner:
         return [self._proc(
             f"agent-{agent}", "agent",
             swarm_argv("agent", "--id", agent, "--scenario", self.cfg.scenario,
-                       "--position-source", self.position_source, *agent_speed,
+                       "--position-source", self.position_source, *self._velocity_args(),
+                       *agent_speed,
                        "--state-dir", str(self.paths.out_dir / "state"),
                        *self.bus_args(endpoint, agent)),
             token=keys.alive_key(self.scenario.swarm, agent), ready=ready_word)
             for agent in self.ids]
+
+    def _velocity_args(self) -> list[str]:
+        """``--velocity-source`` when it is not the agents' default (the filter's)."""
+        return [] if self.velocity_source == "filter" else [
+            "--velocity-source", self.velocity_source]
 
     def _agent_hosts(self, endpoint: str, agent_speed: list[str]) -> list[Proc]:
         """``--pack K``: the agents K at a time in ``swarm agent --ids`` host processes,
@@ -377,7 +387,8 @@ class Planner:
             procs.append(self._proc(
                 f"agents-{group[0]}", "agent",
                 swarm_argv("agent", "--ids", ",".join(group), "--scenario", self.cfg.scenario,
-                           "--position-source", self.position_source, *agent_speed,
+                           "--position-source", self.position_source,
+                           *self._velocity_args(), *agent_speed,
                            "--state-dir", str(self.paths.out_dir / "state"),
                            *self.bus_args(endpoint, "agents")),
                 token=keys.alive_key(sw, group[0]), ready=ready_word,

@@ -279,6 +279,7 @@ class AgentController:
         hold_reason: str | None = None,
         t_ref_s: float = 0.0,
         neighbour_vel_mps: Mapping[str, Sequence[float] | np.ndarray] | None = None,
+        own_vel_mps: Sequence[float] | np.ndarray | None = None,
     ) -> StepResult:
         """One step on a new own-position sample.
 
@@ -289,8 +290,11 @@ class AgentController:
         mode "hold"; t_ref_s: seconds since the run started (for the reference);
         neighbour_vel_mps: their velocity estimates (ENU m/s, by id; a missing one counts
         as zero) for the look-ahead ``params.predict_s`` (the own velocity is the
-        filter's). Margins, sector membership and collision flags are those of the
-        measured positions; only the commanded terms use the predicted ones.
+        filter's, or ``own_vel_mps``: (2,) ENU m/s measured with the own sample, e.g. the
+        autopilot's estimate with its position; a missing or non-finite one falls back to
+        the filter's, which advances either way). Margins, sector membership and collision
+        flags are those of the measured positions; only the commanded terms use the
+        predicted ones.
         A missing or non-finite out-neighbour position, or a non-finite own sample,
         puts the agent in hold with the reason named; the step never raises on data.
         """
@@ -304,6 +308,11 @@ class AgentController:
         if self._last_step_ns is None or t_ns > self._last_step_ns:
             self._last_step_ns = t_ns
         px, py = self._fx, self._fy
+        vx, vy = self._vx, self._vy
+        if own_vel_mps is not None:
+            ox_v, oy_v = float(own_vel_mps[0]), float(own_vel_mps[1])
+            if math.isfinite(ox_v) and math.isfinite(oy_v):
+                vx, vy = ox_v, oy_v
         have_pos = self._ft_ns is not None
         yaw = self.yaw_rad if yaw_rad is None else float(yaw_rad)
         if yaw != self._wo_yaw:
@@ -311,7 +320,7 @@ class AgentController:
 
         nbrs, bad_nbr = _finite_positions(neighbours_m, self.agent_id)
         if self.params.predict_s > 0.0:
-            qx, qy, ahead = self._predicted(px, py, nbrs, neighbour_vel_mps)
+            qx, qy, ahead = self._predicted(px, py, (vx, vy), nbrs, neighbour_vel_mps)
         else:
             qx, qy, ahead = px, py, nbrs
         ux, uy, clamped, margins, ins, ina, energy, incol, missing = self._edge_pass(
@@ -335,7 +344,7 @@ class AgentController:
             mode=mode,
             reason=reason,
             filtered_xy_m=(px, py),
-            vel_est_xy_mps=(self._vx, self._vy),
+            vel_est_xy_mps=(vx, vy),
             _margins_m=margins,
             _inside_sector=ins,
             _inside_s_tilde=ina,
@@ -349,6 +358,7 @@ class AgentController:
         self,
         px: float,
         py: float,
+        own_v: tuple[float, float],
         nbrs: dict[str, tuple[float, float]],
         vels: Mapping[str, Sequence[float] | np.ndarray] | None,
     ) -> tuple[float, float, dict[str, tuple[float, float]]]:
@@ -364,7 +374,7 @@ class AgentController:
             if not (math.isfinite(vx) and math.isfinite(vy)):
                 vx = vy = 0.0
             ahead[name] = (x + tp * vx, y + tp * vy)
-        return px + tp * self._vx, py + tp * self._vy, ahead
+        return px + tp * own_v[0], py + tp * own_v[1], ahead
 
     def _edge_pass(  # noqa: PLR0917 - private, one call site
         self,
