@@ -527,6 +527,49 @@ def test_look_ahead_evaluates_the_law_on_the_predicted_configuration():
     assert a.cmd_mps.tolist() == b.cmd_mps.tolist()
 
 
+def test_look_ahead_with_a_measured_own_velocity():
+    """own_vel_mps (the autopilot's velocity with its position): the look-ahead uses it
+    for the own term and reports it as vel_est; the filter advances as without it (a
+    later step without it is the filter's); a non-finite one falls back to the filter's."""
+    import dataclasses
+
+    tp = 0.6
+    params = dataclasses.replace(PARAMS, predict_s=tp, a_max_mps2=100.0)
+    vp = fov.virtual_points(math.pi / 2, 8.0)
+    edges = [C.OutEdge("t0", vp.offsets_m, vp.radii_m, 0.0, beta_rad=vp.beta_rad)]
+    nbrs = {"t0": np.array([4.0, 1.8])}
+    vels = {"t0": (0.5, -0.2)}
+
+    def ctl():
+        c = C.AgentController(agent_id="me", out_edges=edges, params=params, filter_tau_s=0.0)
+        c.step(t_ns=0, own_pos_m=(0.0, 0.0), neighbours_m=nbrs, neighbour_vel_mps=vels)
+        return c
+
+    a, b, c = ctl(), ctl(), ctl()
+    r = a.step(t_ns=10**9, own_pos_m=(0.3, -0.1), neighbours_m=nbrs, neighbour_vel_mps=vels,
+               own_vel_mps=(-0.2, 0.4))
+    assert r.vel_est_mps.tolist() == [-0.2, 0.4]
+    own_ahead = np.array([0.3, -0.1]) + tp * np.array([-0.2, 0.4])
+    ahead = nbrs["t0"] + tp * np.asarray(vels["t0"])
+    raw = C.agent_command(own_ahead, ahead[None], fov.world_offsets(vp, 0.0)[None],
+                          vp.radii_m[None], ahead[None], params)
+    np.testing.assert_allclose(r.cmd_mps, C.saturate(raw, np.zeros(2), 1.0, params), rtol=1e-12)
+    f = b.step(t_ns=10**9, own_pos_m=(0.3, -0.1), neighbours_m=nbrs, neighbour_vel_mps=vels)
+    assert f.vel_est_mps.tolist() == pytest.approx([0.3, -0.1])
+    assert f.cmd_mps.tolist() != r.cmd_mps.tolist()
+    nan = c.step(t_ns=10**9, own_pos_m=(0.3, -0.1), neighbours_m=nbrs, neighbour_vel_mps=vels,
+                 own_vel_mps=(math.nan, 0.0))
+    assert nan.cmd_mps.tolist() == f.cmd_mps.tolist()
+    # the filter advanced under the measured velocity: the next steps agree
+    for k in (2, 3):
+        x = a.step(t_ns=k * 10**9, own_pos_m=(0.3 * k, -0.1), neighbours_m=nbrs,
+                   neighbour_vel_mps=vels)
+        y = b.step(t_ns=k * 10**9, own_pos_m=(0.3 * k, -0.1), neighbours_m=nbrs,
+                   neighbour_vel_mps=vels)
+        assert x.vel_est_mps.tolist() == y.vel_est_mps.tolist()
+        assert x.filtered_pos_m.tolist() == y.filtered_pos_m.tolist()
+
+
 @pytest.mark.parametrize("bad", [-0.1, 5.5, math.nan])
 def test_look_ahead_out_of_range_is_refused(bad):
     import dataclasses

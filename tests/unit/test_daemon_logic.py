@@ -407,10 +407,10 @@ def test_invalid_events_are_counted_per_key(scenario):
     assert decode(type(st), encode(st)) == st
 
 
-def state(agent, seq, *, yaw=None, pos=None, armed=True):
+def state(agent, seq, *, yaw=None, pos=None, armed=True, vel=None):
     return VehicleState(
         agent=agent, t_ns=T_OFFSET + seq, seq=seq, autopilot="ardupilot", mode="GUIDED",
-        armed=armed, local_pos_m=None, local_vel_mps=None, yaw_rad=yaw, lat_deg=None,
+        armed=armed, local_pos_m=None, local_vel_mps=vel, yaw_rad=yaw, lat_deg=None,
         lon_deg=None, alt_m=None, scenario_pos_m=pos, heartbeat_age_s=0.1, battery_v=None,
         battery_pct=None, link_lost=0, link_received=1, rejected_signing=0, malformed=0,
         watchdog="ok",
@@ -449,6 +449,39 @@ def test_mavlink_position_source_steps_on_state(scenario):
     st = state("uav2", 2, yaw=0.0, pos=(4.5, 1.0, 5.0))
     out = core.handle("state", key("uav2", "state"), st, 12 * MS, 0)
     assert out.cmd.src_t_ns == st.t_ns and out.cmd.nbr_seq["uav2"] == 2
+    assert out.cmd.own_vel == "filter"
+
+
+def test_velocity_source_autopilot_looks_ahead_with_the_states_velocity(scenario):
+    """--velocity-source autopilot: the step's own velocity is the state's local_vel_mps
+    (the autopilot's estimate with its position), published in the pose and named in the
+    cmd; the same steps with the filter's velocity command otherwise."""
+    nb = {a.id: a.start_pos_m for a in scenario.agents if a.id != "uav3"}
+    outs = {}
+    for source in ("filter", "autopilot"):
+        core = make_core(scenario, "uav3", position_source="mavlink", velocity_source=source)
+        ref = build_controller(scenario, "uav3")
+        core.boot(0)
+        core.handle("ctl", CTL, ctl("start"), 0, 0)
+        for k in range(3):
+            feed_all_neighbours(core, scenario, k * 20 * MS, seq=k)
+            st = state("uav3", k + 1, yaw=0.0, pos=(9.0 + 0.01 * k, -0.5, 5.0),
+                       vel=(0.4, -0.3, 0.1))
+            out = core.handle("state", key("uav3", "state"), st, k * 20 * MS + 1, 0)
+            exp = ref.step(t_ns=st.t_ns, own_pos_m=st.scenario_pos_m[:2], neighbours_m=nb,
+                           yaw_rad=0.0, started=True, hold_reason=None, t_ref_s=0.0,
+                           neighbour_vel_mps={j: (0.0, 0.0) for j in nb},
+                           own_vel_mps=(0.4, -0.3) if source == "autopilot" else None)
+            assert out.cmd.vel_mps[:2] == tuple(exp.cmd_mps)
+        assert out.cmd.own_vel == source
+        outs[source] = out
+    assert outs["autopilot"].pose.vel_mps[:2] == (0.4, -0.3)
+    assert outs["filter"].pose.vel_mps[:2] != (0.4, -0.3)
+    assert outs["autopilot"].cmd.vel_mps != outs["filter"].cmd.vel_mps
+    with pytest.raises(ValueError, match="velocity_source"):
+        make_core(scenario, "uav3", position_source="uwb", velocity_source="autopilot")
+    with pytest.raises(ValueError, match="velocity_source"):
+        make_core(scenario, "uav3", position_source="mavlink", velocity_source="gps")
 
 
 def test_status_links_and_loop_rate(scenario):
@@ -657,3 +690,59 @@ def test_own_bridge_gone_holds_until_it_returns(scenario):
     assert core.status(31 * MS, 0).hold_reason == "own bridge gone"
     core.handle("bridge", bridge_key, True, 32 * MS, 0)
     assert own(core, 3, 40 * MS, 4.5, 1.0).cmd.mode == "track"
+
+
+def _record_px4_like_steps(scenario, path, own_vel_as=None):
+    """uav3 on --velocity-source autopilot for 20 steps near its s~ edge (states with a velocity of their
+    own, neighbours moving), everything it read and sent written to a real MCAP file;
+    ``own_vel_as``: rewrite each cmd's own_vel so (a recording that lies about it)."""
+    import msgspec
+
+    from logs.recorder import RecordingWriter
+
+    core = make_core(scenario, "uav3", position_source="mavlink", velocity_source="autopilot")
+    core.boot(0)
+    core.handle("ctl", CTL, ctl("start"), 0, 0)
+    with open(path, "wb") as f:
+        w = RecordingWriter(f, scenario=scenario, swarm=SW, start_ns=T_OFFSET)
+        for k in range(20):
+            mono = k * 400 * MS  # steps far enough apart for the accel limit to let them differ
+            for a in scenario.agents:
+                if a.id != "uav3":
+                    p = msgspec.structs.replace(
+                        pose(a.id, k, a.start_pos_m[0], a.start_pos_m[1] + 0.02 * k, mono=mono),
+                        vel_mps=(0.0, 1.0, 0.0))
+                    core.handle("pose", key(a.id, "pose"), p, mono, 0)
+                    w.write_message(key(a.id, "pose"), p, T_OFFSET + mono)
+                    if a.id in core.config.watchers:  # they fly: no hold for them
+                        core.handle("watch", key(a.id, "cmd"), watcher_cmd(a.id, k, mono=mono),
+                                    mono, 0)
+            st = state("uav3", k + 1, yaw=0.0, pos=(10.0 + 0.01 * k, -1.6 + 0.01 * k, 5.0),
+                       vel=(0.6, -0.4 + 0.02 * k, 0.0))
+            st = msgspec.structs.replace(st, t_ns=T_OFFSET + mono)  # sent as measured
+            out = core.handle("state", key("uav3", "state"), st, mono + 1, T_OFFSET + mono + 2)
+            w.write_message(key("uav3", "state"), st, T_OFFSET + mono + 1)
+            assert out.cmd.mode == "track", out.cmd.reason
+            cmd = out.cmd if own_vel_as is None else msgspec.structs.replace(
+                out.cmd, own_vel=own_vel_as)
+            w.write_message(key("uav3", "cmd"), cmd, T_OFFSET + mono + 2)
+            w.write_message(key("uav3", "pose"), out.pose, T_OFFSET + mono + 2)
+        w.finish()
+
+
+def test_replay_verify_feeds_back_the_autopilot_velocity(scenario, tmp_path):
+    """swarm replay --verify re-runs a --velocity-source autopilot agent exactly (the
+    state's local_vel_mps as the own velocity, as cmd.own_vel says); told "filter"
+    instead, the re-run commands differ: the field is what the check rests on."""
+    from logs._mcapio import open_recording
+    from logs.replay import verify
+
+    _record_px4_like_steps(scenario, tmp_path / "ok.mcap")
+    _record_px4_like_steps(scenario, tmp_path / "lie.mcap", own_vel_as="filter")
+    with open_recording(tmp_path / "ok.mcap") as rec:
+        ok = verify(rec, scenario).agents["uav3"]
+    with open_recording(tmp_path / "lie.mcap") as rec:
+        lie = verify(rec, scenario).agents["uav3"]
+    assert ok.steps == 20 and ok.skipped == 0 and not ok.problems, ok
+    assert ok.max_deviation_mps <= 1e-12, ok
+    assert lie.steps == 20 and lie.max_deviation_mps > 1e-4, lie

@@ -124,3 +124,33 @@ def test_pack_2_puts_two_bridges_in_each_host_with_a_link_per_id(tmp_path) -> No
         alone = one[f"bridge-{a}"]
         tail = alone[alone.index("--arm"):]
         assert argv[argv.index("--arm"):] == tail
+
+
+def _planner_agent_argvs(tmp_path, **cfg):
+    from agents.launch import UpConfig
+    from agents.launch.plan import Planner, RunPaths
+    from swarm.config import load_scenario
+
+    up = UpConfig(scenario="paper", out_dir=tmp_path / "run", **cfg)
+    planner = Planner(up, load_scenario("paper"), RunPaths(tmp_path / "run"))
+    return planner, [p.child.argv for p in planner._agents("tcp/127.0.0.1:7447")]
+
+
+def test_px4_sih_agents_on_px4_positions_take_px4_velocity_others_the_filters(tmp_path) -> None:
+    """--autopilot px4-sih with mavlink positions: every agent gets --velocity-source
+    autopilot (bridges.px4_sih.Px4Sih.velocity_source); with uwb positions, on ArduCopter
+    SITL and in simulation the agents' argv is as before (no such flag: the filter's)."""
+    cases = [({"autopilot": "px4-sih", "px4_dir": tmp_path, "position_source": "mavlink"},
+              "autopilot"),
+             ({"autopilot": "px4-sih", "px4_dir": tmp_path, "position_source": "uwb"}, "filter"),
+             ({"autopilot": "arducopter-sitl", "sitl_binary": tmp_path / "arducopter",
+               "position_source": "mavlink"}, "filter"),
+             ({}, "filter")]
+    for cfg, want in cases:
+        planner, argvs = _planner_agent_argvs(tmp_path, **cfg)
+        assert planner.velocity_source == want, cfg
+        for argv in argvs:
+            if want == "filter":
+                assert "--velocity-source" not in argv, (cfg, argv)
+            else:
+                assert argv[argv.index("--velocity-source") + 1] == want, (cfg, argv)
