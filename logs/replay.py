@@ -11,9 +11,10 @@ from its first message), ``--topics GLOB`` (repeatable; fnmatch on the key) sele
 the daemon builds it, from :func:`swarm.plan.plan_for`) on that agent's recorded
 inputs, one step per recorded control-step command (``cmd.src_t_ns != 0``; the daemon's
 timer holds carry 0 and are skipped): the own position sample with ``t_ns ==
-cmd.src_t_ns`` (``uwb``, or the ``state``'s ``scenario_pos_m``), the neighbour poses named
-by ``cmd.nbr_seq``, the yaw of the VehicleState named by ``cmd.state_seq`` (in
-recordings made before that field, by the own id in ``nbr_seq``),
+cmd.src_t_ns`` (``uwb``, or the ``state``'s ``scenario_pos_m``, and its ``local_vel_mps``
+when ``cmd.own_vel`` is ``autopilot``), the neighbour poses named by ``cmd.nbr_seq``, the
+yaw of the VehicleState named by ``cmd.state_seq`` (in recordings made before that
+field, by the own id in ``nbr_seq``),
 started = ``cmd.mode != "idle"``, the hold reason when ``cmd.mode == "hold"``, and the
 leader's reference time from the first non-idle step (the daemon's rule). It reports the
 largest deviation |u_replayed − u_recorded| (m/s, max norm over x, y) per agent. The
@@ -29,7 +30,7 @@ import math
 import sys
 import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -201,6 +202,41 @@ def _decoded(rec: Recording) -> dict[tuple[str, str], list[Any]]:
     return out
 
 
+def _recorded_inputs(
+    cmd: Any, agent: str, data: Mapping[tuple[str, str], list[Any]],
+    poses: dict[str, dict[int, Any]], *, state_yaw: Mapping[int, float | None],
+    problems: list[str],
+) -> tuple[dict[str, tuple[float, float]], dict[str, tuple[float, float]], float | None, bool]:
+    """The neighbour positions and velocities (x, y by id) and the yaw that ``cmd``'s step
+    read, looked up by the seqs it names; True when one is not in the recording (said in
+    ``problems``). ``poses``: a per-neighbour seq table, filled as needed."""
+    nbrs: dict[str, tuple[float, float]] = {}
+    nbr_v: dict[str, tuple[float, float]] = {}
+    yaw: float | None = None
+    missing = False
+    # recordings made before cmd.state_seq named that state by the own id in nbr_seq
+    yaw_seq = cmd.state_seq if cmd.state_seq is not None else cmd.nbr_seq.get(agent)
+    if yaw_seq is not None:
+        yaw = state_yaw.get(yaw_seq)
+        if yaw is None:
+            missing = True
+            problems.append(f"cmd seq {cmd.seq}: no state seq {yaw_seq} for yaw")
+    for j, seq in cmd.nbr_seq.items():
+        if j == agent:
+            continue
+        table = poses.get(j)
+        if table is None:
+            table = poses[j] = {m.seq: m for m in data.get((j, "pose"), [])}
+        pose = table.get(seq)
+        if pose is None:
+            missing = True
+            problems.append(f"cmd seq {cmd.seq}: pose {j} seq {seq} not recorded")
+            continue
+        nbrs[j] = (pose.pos_m[0], pose.pos_m[1])
+        nbr_v[j] = (pose.vel_mps[0], pose.vel_mps[1])
+    return nbrs, nbr_v, yaw, missing
+
+
 def verify(rec: Recording, scenario: Scenario) -> VerifyReport:
     """Re-run every agent's controller on its recorded inputs (see the module docstring)."""
     from swarm.plan import controller_for, plan_for
@@ -216,6 +252,8 @@ def verify(rec: Recording, scenario: Scenario) -> VerifyReport:
         states = data.get((agent, "state"), [])
         state_pos = {(m.t_ns if m.pos_t_ns is None else m.pos_t_ns): m.scenario_pos_m
                      for m in states if m.scenario_pos_m is not None}
+        state_vel = {(m.t_ns if m.pos_t_ns is None else m.pos_t_ns): m.local_vel_mps
+                     for m in states if m.scenario_pos_m is not None}
         state_yaw = {m.seq: m.yaw_rad for m in states}
         poses: dict[str, dict[int, Any]] = {}
         agent_plan = plan_for(scenario, agent)
@@ -228,36 +266,17 @@ def verify(rec: Recording, scenario: Scenario) -> VerifyReport:
                 t0_ns = None
             prev_seq = cmd.seq
             own = uwb.get(cmd.src_t_ns)
+            own_vel = None
             if own is None:
                 own = state_pos.get(cmd.src_t_ns)
+                if cmd.own_vel == "autopilot":
+                    own_vel = state_vel.get(cmd.src_t_ns)
             if own is None:
                 res.skipped += 1
                 res.problems.append(f"cmd seq {cmd.seq}: no own sample with t_ns {cmd.src_t_ns}")
                 continue
-            nbrs: dict[str, tuple[float, float]] = {}
-            nbr_v: dict[str, tuple[float, float]] = {}
-            yaw: float | None = None
-            missing = False
-            # recordings made before cmd.state_seq named that state by the own id in nbr_seq
-            yaw_seq = cmd.state_seq if cmd.state_seq is not None else cmd.nbr_seq.get(agent)
-            if yaw_seq is not None:
-                yaw = state_yaw.get(yaw_seq)
-                if yaw is None:
-                    missing = True
-                    res.problems.append(f"cmd seq {cmd.seq}: no state seq {yaw_seq} for yaw")
-            for j, seq in cmd.nbr_seq.items():
-                if j == agent:
-                    continue
-                table = poses.get(j)
-                if table is None:
-                    table = poses[j] = {m.seq: m for m in data.get((j, "pose"), [])}
-                pose = table.get(seq)
-                if pose is None:
-                    missing = True
-                    res.problems.append(f"cmd seq {cmd.seq}: pose {j} seq {seq} not recorded")
-                    continue
-                nbrs[j] = (pose.pos_m[0], pose.pos_m[1])
-                nbr_v[j] = (pose.vel_mps[0], pose.vel_mps[1])
+            nbrs, nbr_v, yaw, missing = _recorded_inputs(
+                cmd, agent, data, poses, state_yaw=state_yaw, problems=res.problems)
             started = cmd.mode != "idle"
             if cmd.ref_t0_ns is not None:
                 t0_ns = cmd.ref_t0_ns  # recorded (kept across a restart of the agent)
@@ -267,7 +286,8 @@ def verify(rec: Recording, scenario: Scenario) -> VerifyReport:
             result = ctrl.step(t_ns=cmd.src_t_ns, own_pos_m=(own[0], own[1]), neighbours_m=nbrs,
                                yaw_rad=yaw, started=started,
                                hold_reason=(cmd.reason if cmd.mode == "hold" else None),
-                               t_ref_s=t_ref_s, neighbour_vel_mps=nbr_v)
+                               t_ref_s=t_ref_s, neighbour_vel_mps=nbr_v,
+                               own_vel_mps=None if own_vel is None else own_vel[:2])
             if missing:
                 res.skipped += 1  # stepped (the filter must advance) but not comparable
                 continue
