@@ -90,6 +90,9 @@ class FlightData:
     uwb_log: dict[str, dict[int, int]] = field(default_factory=dict)
     #: log time of the first ``land`` / ``emergency_stop`` control (None: none recorded)
     land_ns: int | None = None
+    #: agent -> {own sample src_t_ns: its pose's t_ns}: when the agent reckons that sample
+    #: was sent, on its own wall clock (its sender clock fit; swarm.clock)
+    pose_sent: dict[str, dict[int, int]] = field(default_factory=dict)
 
     def flight_window_ns(self, agent: str) -> tuple[int, int]:
         """[from, to] log times in which ``agent``'s links are judged (module docstring)."""
@@ -139,9 +142,9 @@ def load_flight(rec: Recording, scenario: Scenario | None = None) -> FlightData:
     modes: dict[str, list[tuple[int, str, str]]] = {}
     fox: list[tuple[int, int, str]] = []
     uwb_log: dict[str, dict[int, int]] = {}
+    pose_sent: dict[str, dict[int, int]] = {}
     land_ns: int | None = None
     want = set(chans) | ({log_chan} if log_chan is not None else set())
-    types = _keys.KINDS
     for cid, _seq, log_ns, _pub, data in rec.messages(channel_ids=want):
         if cid == log_chan:
             try:
@@ -159,13 +162,14 @@ def load_flight(rec: Recording, scenario: Scenario | None = None) -> FlightData:
             if ctl.action in ("land", "emergency_stop") and land_ns is None:
                 land_ns = log_ns
             continue
-        msg = _msgs.decode(types[kind], data)
+        msg = _msgs.decode(_keys.KINDS[kind], data)
         seqs.setdefault(key, []).append(msg.seq)
         if kind == "uwb":
             uwb_log.setdefault(agent, {})[msg.t_ns] = log_ns
         elif kind == "pose":
             pose_t.setdefault(agent, []).append(log_ns)
             pose_p.setdefault(agent, []).append((msg.pos_m[0], msg.pos_m[1]))
+            pose_sent.setdefault(agent, {})[msg.src_t_ns] = msg.t_ns
         elif kind == "cmd":
             cmd_t.setdefault(agent, []).append(log_ns)
             cmd_v.setdefault(agent, []).append((msg.vel_mps[0], msg.vel_mps[1]))
@@ -190,7 +194,7 @@ def load_flight(rec: Recording, scenario: Scenario | None = None) -> FlightData:
         yaw={a: (np.asarray(yaw_t.get(a, []), dtype=np.int64),
                  np.asarray(yaw_v.get(a, []), dtype=np.float64)) for a in ids},
         seqs={k: np.asarray(v, dtype=np.int64) for k, v in seqs.items()},
-        uwb_log=uwb_log,
+        uwb_log=uwb_log, pose_sent=pose_sent,
         status_modes=modes, foxglove_logs=fox, invalid_samples=invalid, land_ns=land_ns,
     )
 
@@ -306,18 +310,22 @@ def _latencies(fd: FlightData, log: list[str]) -> dict[str, dict[str, float] | N
     the recorder's clock, so it is right whatever the senders' clocks (or --speed) are.
     "step" (the agent's cmd stamp minus its sample's stamp) and "uwb_to_recorder" compare
     a sample's stamp with other clocks, which holds only while the sample clock runs at
-    real time. Where it does not (simulated vehicles at --speed != 1) the step is taken
-    from the recorder's arrival of the sample instead, and uwb_to_recorder is left out.
+    real time. Where it does not (simulated vehicles at --speed != 1) the step is the
+    cmd's stamp minus its pose's (both the agent's wall clock: the pose is stamped with
+    when the agent reckons its sample was sent, from its fit of the sender's clock), and
+    uwb_to_recorder is left out. Recordings without that pose fall back to the recorder's
+    arrival of the sample (which the agent may see first: a bound, not a figure).
     """
     step, e2e, pipeline = [], [], []
     for agent, meta in fd.cmd_meta.items():
         uwb_seen = fd.uwb_log.get(agent, {})
+        sent = fd.pose_sent.get(agent, {})
         rate = sample_clock_rate(meta)
         scaled = rate is not None and abs(rate - 1.0) > CLOCK_RATE_TOLERANCE
         if scaled:
             log.append(f"          {agent}'s sample stamps run at {rate:.2f}x the recorder's "
-                       "clock (simulated time): its step latency is timed from the "
-                       "recorder's arrival of each sample")
+                       "clock (simulated time): its step latency is timed from when "
+                       "the agent reckons each sample was sent (its pose's stamp)")
         for log_ns, _mode, _reason, t_ns, src in meta:
             if not src:
                 continue
@@ -327,6 +335,8 @@ def _latencies(fd: FlightData, log: list[str]) -> dict[str, dict[str, float] | N
             if not scaled:
                 step.append(t_ns - src)
                 e2e.append(log_ns - src)
+            elif src in sent:
+                step.append(t_ns - sent[src])
             elif seen_ns is not None:
                 step.append(t_ns - seen_ns)
     return {"pipeline": _stats_ms(pipeline), "step": _stats_ms(step),

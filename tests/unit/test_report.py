@@ -227,12 +227,15 @@ def test_holds_are_listed_with_their_reason_and_end() -> None:
     assert "uav2 held 5.00 s to end: ctl land" in text
 
 
-def _write_timed(path: Path, speed: float) -> None:
+def _write_timed(path: Path, speed: float, *, poses: bool) -> None:
     """uav1 of paper: a sample every 20 ms of wall time stamped on a clock running ``speed``
-    times wall time (the simulated vehicles' clock), its cmd 2 ms (wall) after it."""
-    from swarm.messages import VelocityCmd
+    times wall time (the simulated vehicles' clock), its cmd 2 ms (wall) after the recorder
+    saw it and 3 ms after it was sent; with ``poses`` the agent's pose of each step,
+    stamped with when the sample was sent (on the agent's clock)."""
+    from swarm.messages import Pose, VelocityCmd
 
     uwb, cmd = keys.agent_key("paper", "uav1", "uwb"), keys.agent_key("paper", "uav1", "cmd")
+    pose = keys.agent_key("paper", "uav1", "pose")
     ms = 1_000_000
     with open(path, "wb") as f:
         w = RecordingWriter(f, swarm="paper")
@@ -244,21 +247,28 @@ def _write_timed(path: Path, speed: float) -> None:
             w.write_sample(cmd, encode(VelocityCmd(
                 agent="uav1", t_ns=wall + 3 * ms, seq=i, vel_mps=(0.0, 0.0, 0.0),
                 yaw_rate_radps=0.0, mode="track", reason="", src_t_ns=stamp)), wall + 4 * ms)
+            if poses:
+                w.write_sample(pose, encode(Pose(
+                    agent="uav1", t_ns=wall, seq=i, pos_m=(0.0, 0.0, 1.0),
+                    vel_mps=(0.0, 0.0, 0.0), src_t_ns=stamp)), wall + 4 * ms)
         w.finish()
 
 
+@pytest.mark.parametrize("poses", [True, False])
 @pytest.mark.parametrize("speed", [1.0, 4.0])
-def test_latencies_are_right_at_any_speed(tmp_path: Path, speed: float) -> None:
+def test_latencies_are_right_at_any_speed(tmp_path: Path, speed: float, poses: bool) -> None:
     """At --speed 4 the samples' stamps are simulated time: the step latency must still be
-    the 2 ms the agent took, not stamp differences across two clocks (once −676,729 ms)."""
+    the 3 ms from the sample's sending to the step, from the pose's stamp (the agent's
+    reckoning of when it was sent), not stamp differences across two clocks (once
+    −676,729 ms); a recording without poses falls back to the recorder's arrival (2 ms)."""
     path = tmp_path / "t.mcap"
-    _write_timed(path, speed)
+    _write_timed(path, speed, poses=poses)
     with open_recording(path) as rec:
         fd = report.load_flight(rec, load_scenario("paper"))
     assert report.sample_clock_rate(fd.cmd_meta["uav1"]) == pytest.approx(speed, rel=1e-6)
     v = report.compute_verdict(fd)
     assert v.latency_ms["pipeline"]["p50"] == pytest.approx(3.0)
-    assert v.latency_ms["step"]["p50"] == pytest.approx(3.0 if speed == 1 else 2.0)
+    assert v.latency_ms["step"]["p50"] == pytest.approx(3.0 if speed == 1 or poses else 2.0)
     if speed == 1:
         assert v.latency_ms["uwb_to_recorder"]["p50"] == pytest.approx(4.0)
     else:
