@@ -356,3 +356,17 @@ def test_recorder_killed_and_recorder_disk_full_the_swarm_flies_on(tmp_path: Pat
               f"{kept['full']}; the swarm flew on")
     finally:
         subprocess.run(["umount", "-l", str(full_dir)], check=False, capture_output=True)
+
+
+def test_seq_runs_counts_the_mesh_settling_apart_from_losses() -> None:
+    """Seqs missing right after a run's first recorded one (the peer mesh settling) are
+    counted as settling, every later one as a gap; a restart starts a new run, with its
+    own settling."""
+    from _swarm import SETTLE_SEQS
+
+    late = 46 + SETTLE_SEQS + 1
+    r = seq_runs([46, 49, *range(50, late), late + 2, late + 3])
+    assert (r.settling, r.gaps, r.missing, r.runs) == (2, 2, [late, late + 1], [(46, late + 3)])
+    r = seq_runs([46, *range(47, late), 0, 3, 4, *range(5, late), late + 2])
+    assert (r.settling, r.gaps, r.missing) == (2, 2, [late, late + 1])
+    assert r.runs == [(46, late - 1), (0, late + 2)]
