@@ -114,11 +114,20 @@ def test_verify_reproduces_a_live_run_to_1e9(live_mcap: Path) -> None:
     assert rc == 0, rep
     assert rep["ok"] is True
     assert rep["max_deviation_mps"] <= TOLERANCE_MPS, rep
-    for agent, res in rep["agents"].items():
-        # every recorded control step (not the timer holds) was re-run; at most the first
-        # few, while the agents were still idle, can miss a neighbour pose that was put
-        # before zenoh had routed the publisher to the recorder's fresh subscription
-        assert res["skipped"] <= 3, f"{agent}: {res}"
+    # the CLI's JSON lists an agent's first 20 problems: check all of them in-process
+    from logs.replay import load_recorded_scenario, verify
+
+    with open_recording(live_mcap) as rec:
+        full = verify(rec, load_recorded_scenario(rec))
+    for agent, cli_res in rep["agents"].items():
+        res = {**cli_res, "problems": full.agents[agent].problems}
+        assert res["skipped"] == full.agents[agent].skipped, (agent, res["skipped"])
+        # every recorded control step (not the timer holds) was re-run, but for steps
+        # before the start (idle, checked below) that read a neighbour pose put before
+        # zenoh had routed its publisher to the recorder's fresh subscription (the peer
+        # mesh settling). Usually 0-3 steps; once in CI uav2's first 23 steps, all on
+        # uav4's pose seq 1 (uav4's agent published its second pose 0.4 s later).
+        assert res["steps"] > MIN_TRACK_STEPS, f"{agent}: {res}"
         mode_of = {c.seq: c.mode for c in steps[agent]}
         for problem in res["problems"]:
             # Only missing inputs: a pose or the own sample of a start-up step (idle: put
