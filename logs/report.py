@@ -5,9 +5,13 @@ same way, from its ``pose`` messages on the recorder's clock (log_time):
 
 - **Margins** are recomputed with :func:`swarm.fov.margins_m` at every pose sample of
   the sensing agent i of each edge i→j, with the latest pose of j at that time and the
-  sector assigned at t₀ (``scenario.edge_sectors()``), turned by i's latest status yaw
-  (the scenario's before any). A link is *held* when all four margins stay ≥ 0 (the
-  target stays in s̃, so in the true sector) at every sample of its *flight window*:
+  sector assigned at t₀ (``scenario.edge_sectors()``), turned by i's latest yaw: that
+  of its ``state`` (the autopilot's heading, the one i's sectors turn with, ~50 Hz)
+  when the recording has any with a yaw, else of its ``status`` (5 Hz: while a copter
+  turns at 70 deg/s a status is up to 14 deg old, which once judged a held link
+  broken by 0.27 m at its first tracked sample), else the scenario's. A link is *held*
+  when all four margins stay ≥ 0 (the target stays in s̃, so in the true sector) at
+  every sample of its *flight window*:
   from i's first ``track`` command (after ``start`` and its start gate: a copter still
   turning to its heading on the ground is not flying the law) to the first ``land`` or
   ``emergency_stop`` control; the whole recording when i never tracked or nothing
@@ -70,8 +74,9 @@ class FlightData:
 
     poses/cmds: agent -> Series of (N, 2) positions / commands; cmd_meta: agent -> list of
     (log_ns, mode, reason, t_ns, src_t_ns); yaw: agent -> (log_ns array, yaw array) from
-    status; seqs: key -> seq array in receive order; status_modes: agent -> list of
-    (log_ns, mode, reason); foxglove_logs: list of (log_ns, level, text).
+    state (status when no state reports a yaw; module docstring); seqs: key -> seq array
+    in receive order; status_modes: agent -> list of (log_ns, mode, reason);
+    foxglove_logs: list of (log_ns, level, text).
     """
 
     path: str
@@ -103,15 +108,9 @@ class FlightData:
         return lo, hi
 
 
-def load_flight(rec: Recording, scenario: Scenario | None = None) -> FlightData:
-    """Decode the typed channels of ``rec`` (scenario from its attachment if not given).
-
-    Raises ValueError (McapFormatError for a corrupt chunk) naming what is wrong.
-    """
-    from logs.replay import load_recorded_scenario
-
-    if scenario is None:
-        scenario = load_recorded_scenario(rec)
+def _typed_channels(rec: Recording) -> tuple[dict[int, tuple[str, str, str]], int | None, int]:
+    """channel id -> (key, agent, kind) of what the report reads, the ``/foxglove/log``
+    channel (None: none) and the count of messages on schemaless channels."""
     chans: dict[int, tuple[str, str, str]] = {}
     log_chan = None
     invalid = 0
@@ -131,6 +130,19 @@ def load_flight(rec: Recording, scenario: Scenario | None = None) -> FlightData:
             chans[cid] = (ch.topic, parts.agent, parts.kind)
         elif parts.kind == "ctl":
             chans[cid] = (ch.topic, "", "ctl")
+    return chans, log_chan, invalid
+
+
+def load_flight(rec: Recording, scenario: Scenario | None = None) -> FlightData:
+    """Decode the typed channels of ``rec`` (scenario from its attachment if not given).
+
+    Raises ValueError (McapFormatError for a corrupt chunk) naming what is wrong.
+    """
+    from logs.replay import load_recorded_scenario
+
+    if scenario is None:
+        scenario = load_recorded_scenario(rec)
+    chans, log_chan, invalid = _typed_channels(rec)
     pose_t: dict[str, list[int]] = {}
     pose_p: dict[str, list[tuple[float, float]]] = {}
     cmd_t: dict[str, list[int]] = {}
@@ -138,6 +150,8 @@ def load_flight(rec: Recording, scenario: Scenario | None = None) -> FlightData:
     cmd_meta: dict[str, list[tuple[int, str, str, int, int]]] = {}
     yaw_t: dict[str, list[int]] = {}
     yaw_v: dict[str, list[float]] = {}
+    state_yaw_t: dict[str, list[int]] = {}
+    state_yaw_v: dict[str, list[float]] = {}
     seqs: dict[str, list[int]] = {}
     modes: dict[str, list[tuple[int, str, str]]] = {}
     fox: list[tuple[int, int, str]] = []
@@ -179,6 +193,9 @@ def load_flight(rec: Recording, scenario: Scenario | None = None) -> FlightData:
             yaw_t.setdefault(agent, []).append(log_ns)
             yaw_v.setdefault(agent, []).append(msg.yaw_rad)
             modes.setdefault(agent, []).append((log_ns, msg.mode, msg.hold_reason))
+        elif kind == "state" and msg.yaw_rad is not None:
+            state_yaw_t.setdefault(agent, []).append(log_ns)
+            state_yaw_v.setdefault(agent, []).append(msg.yaw_rad)
     ids = tuple(scenario.ids)
     t0 = rec.start_ns
 
@@ -191,12 +208,18 @@ def load_flight(rec: Recording, scenario: Scenario | None = None) -> FlightData:
         poses={a: series(pose_t, pose_p, a) for a in ids},
         cmds={a: series(cmd_t, cmd_v, a) for a in ids},
         cmd_meta=cmd_meta,
-        yaw={a: (np.asarray(yaw_t.get(a, []), dtype=np.int64),
-                 np.asarray(yaw_v.get(a, []), dtype=np.float64)) for a in ids},
+        yaw={a: _yaw_series(*((state_yaw_t, state_yaw_v) if a in state_yaw_t
+                              else (yaw_t, yaw_v)), a) for a in ids},
         seqs={k: np.asarray(v, dtype=np.int64) for k, v in seqs.items()},
         uwb_log=uwb_log, pose_sent=pose_sent,
         status_modes=modes, foxglove_logs=fox, invalid_samples=invalid, land_ns=land_ns,
     )
+
+
+def _yaw_series(t: dict[str, list[int]], v: dict[str, list[float]],
+                agent: str) -> tuple[np.ndarray, np.ndarray]:
+    return (np.asarray(t.get(agent, []), dtype=np.int64),
+            np.asarray(v.get(agent, []), dtype=np.float64))
 
 
 def _latest(t_src: np.ndarray, t_query: np.ndarray) -> np.ndarray:

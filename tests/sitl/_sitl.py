@@ -101,7 +101,8 @@ def assert_flight_ok(code: int, verdict: dict[str, Any], scenario_r_h_m: float =
 
 
 def yaw_errors_in_flight_deg(mcap: Path) -> list[float]:
-    """|status yaw − the scenario's| (deg) of every status in each agent's flight window."""
+    """|yaw − the scenario's| (deg) of every yaw sample in each agent's flight window
+    (``FlightData.yaw``: the vehicle's state, else the agent's status)."""
     import math
 
     from logs._mcapio import open_recording

@@ -274,3 +274,59 @@ def test_latencies_are_right_at_any_speed(tmp_path: Path, speed: float, poses: b
     else:
         assert v.latency_ms["uwb_to_recorder"] is None
         assert any("4.00x the recorder's clock" in line for line in v.event_log)
+
+
+def _write_turning(path: Path, *, states: bool) -> None:
+    """uav3 and uav4 of paper at their start positions, uav3's last status (5 Hz) from
+    while it was still turning (+40 deg off, uav4 out of its sector) and, with
+    ``states``, its VehicleState (the autopilot's heading, ~50 Hz) since then at the
+    scenario's yaw; uav3 tracks from its first pose."""
+    from swarm.messages import AgentStatus, Pose, VehicleState, VelocityCmd
+
+    sc = load_scenario("paper")
+    ms = 1_000_000
+    yaw = sc.agents[2].yaw_rad
+    with open(path, "wb") as f:
+        w = RecordingWriter(f, swarm="paper")
+        w.write_sample(keys.agent_key("paper", "uav3", "status"), encode(AgentStatus(
+            agent="uav3", t_ns=T0, seq=0, mode="idle", hold_reason="", links=(), loop_hz=0.0,
+            invalid={}, yaw_rad=yaw + math.radians(40.0), yaw_mismatch=True)), T0)
+        if states:
+            w.write_sample(keys.agent_key("paper", "uav3", "state"), encode(VehicleState(
+                agent="uav3", t_ns=T0 + 20 * ms, seq=0, autopilot="ardupilot", mode="GUIDED",
+                armed=True, local_pos_m=None, local_vel_mps=None, yaw_rad=yaw, lat_deg=None,
+                lon_deg=None, alt_m=None, scenario_pos_m=None, heartbeat_age_s=0.0,
+                battery_v=None, battery_pct=None, link_lost=0, link_received=1,
+                rejected_signing=0, malformed=0, watchdog="ok")), T0 + 20 * ms)
+        for k, agent in ((3, "uav4"), (2, "uav3")):
+            w.write_sample(keys.agent_key("paper", agent, "pose"), encode(Pose(
+                agent=agent, t_ns=T0 + 40 * ms, seq=0, pos_m=(*sc.agents[k].start_pos_m[:2], 1.0),
+                vel_mps=(0.0, 0.0, 0.0), src_t_ns=T0 + 40 * ms)), T0 + 40 * ms + 4 - k)
+        w.write_sample(keys.agent_key("paper", "uav3", "cmd"), encode(VelocityCmd(
+            agent="uav3", t_ns=T0 + 40 * ms, seq=0, vel_mps=(0.0, 0.0, 0.0),
+            yaw_rate_radps=0.0, mode="track", reason="", src_t_ns=T0 + 40 * ms)),
+            T0 + 40 * ms)
+        w.write_sample(keys.agent_key("paper", "uav3", "pose"), encode(Pose(
+            agent="uav3", t_ns=T0 + 60 * ms, seq=1, pos_m=(*sc.agents[2].start_pos_m[:2], 1.0),
+            vel_mps=(0.0, 0.0, 0.0), src_t_ns=T0 + 60 * ms)), T0 + 60 * ms)
+        w.finish()
+
+
+@pytest.mark.parametrize("states", [True, False])
+def test_margins_turn_with_the_vehicles_heading_not_a_stale_status(tmp_path: Path,
+                                                                   states: bool) -> None:
+    """The sectors turn with the latest yaw of the vehicle's state (~50 Hz), not the
+    agent's 5 Hz status: once in CI a status 0.2 s old, from a copter still turning at
+    70 deg/s, judged a held link broken (-0.27 m) at its first tracked sample. Without
+    states the status's yaw is the one there is."""
+    path = tmp_path / "turn.mcap"
+    _write_turning(path, states=states)
+    with open_recording(path) as rec:
+        fd = report.load_flight(rec, load_scenario("paper"))
+    (m,) = [e for e in report.edge_margins(fd) if e.name == "uav3>uav4"]
+    assert len(m.t_ns) == 2
+    if states:
+        assert np.all(m.margins_m > 0.0), m.margins_m
+        assert report.compute_verdict(fd).links_held["uav3>uav4"]
+    else:
+        assert np.all(m.margins_m.min(axis=1) < 0.0), m.margins_m
