@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import math
 import time
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Final
 
@@ -22,8 +23,9 @@ from agents.launch.watch import SwarmWatch
 
 if TYPE_CHECKING:
     from swarm.config import Scenario
+    from swarm.messages import AgentStatus
 
-__all__ = ["AIRBORNE_FRAC", "LANDED_M", "Flight", "FlightTimeouts"]
+__all__ = ["AIRBORNE_FRAC", "LANDED_M", "Flight", "FlightTimeouts", "start_gate_waiting"]
 
 #: A vehicle counts as airborne above this fraction of the take-off altitude.
 AIRBORNE_FRAC: Final[float] = 0.8
@@ -119,36 +121,10 @@ class Flight:
 
     # ---- the start gate ---------------------------------------------------------------
     def start_gate(self) -> dict[str, str]:
-        """Agents not yet ready to start tracking -> why (empty: all ready).
-
-        Ready: a status since take-off with its yaw within tolerance and every expected
-        out-link inside s̃ (the agents' own start gate).
-        """
-        waiting: dict[str, str] = {}
-        edges = [(self.ids[i], self.ids[j]) for i, j in self.scenario.edges]
-        for agent in self.ids:
-            status = self.watch.status(agent)
-            if status is None:
-                waiting[agent] = "no status"
-                continue
-            why = []
-            if status.yaw_mismatch:
-                want = self.scenario.agents[self.scenario.agent_index(agent)].yaw_rad
-                tol = self.scenario.safety.yaw_tolerance_rad
-                why.append(f"yaw {math.degrees(status.yaw_rad):.0f} deg, the scenario's "
-                           f"{math.degrees(want):.0f} +- {math.degrees(tol):.0f} deg")
-            links = {link.target: link for link in status.links}
-            for src, dst in edges:
-                if src != agent:
-                    continue
-                link = links.get(dst)
-                if link is None:
-                    why.append(f"no margins for {dst}")
-                elif not link.inside_approx:
-                    why.append(f"{dst} outside s~ (margin {min(link.margins_m):.2f} m)")
-            if why:
-                waiting[agent] = ", ".join(why)
-        return waiting
+        """Agents not yet ready to start tracking -> why (empty: all ready); see
+        :func:`start_gate_waiting`."""
+        return start_gate_waiting(self.scenario, self.ids,
+                                  {a: self.watch.status(a) for a in self.ids})
 
     def wait_start_gate(self, timeout_s: float) -> None:
         """Wait (bounded) until every agent may start tracking, saying whom it waits for."""
@@ -259,3 +235,47 @@ class Flight:
             if time.monotonic() > deadline or self.signals.count >= 2:
                 self.failures.append(f"not landed within {timeout_s:.0f} s: {', '.join(flying)}")
                 return False
+
+
+def start_gate_waiting(scenario: Scenario, ids: Sequence[str],
+                       statuses: Mapping[str, AgentStatus | None]) -> dict[str, str]:
+    """Agents of ``ids`` not yet ready to start tracking -> why (empty: all ready).
+
+    Ready: a status (the latest, ``statuses``) with its yaw within tolerance and every
+    expected out-link inside s̃ (the agents' own start gate). A link with no margins is
+    one the agent's last step had no fresh position for: then what the agent itself says
+    is wrong (its idle hold reason, e.g. ``neighbour uav2 stale (0.93 s)`` on a machine
+    that cannot carry the swarm) is quoted, so the message names the cause.
+    """
+    waiting: dict[str, str] = {}
+    edges = [(ids[i], ids[j]) for i, j in scenario.edges]
+    for agent in ids:
+        status = statuses.get(agent)
+        if status is None:
+            waiting[agent] = "no status"
+            continue
+        why = []
+        if status.yaw_mismatch:
+            want = scenario.agents[scenario.agent_index(agent)].yaw_rad
+            tol = scenario.safety.yaw_tolerance_rad
+            why.append(f"yaw {math.degrees(status.yaw_rad):.0f} deg, the scenario's "
+                       f"{math.degrees(want):.0f} +- {math.degrees(tol):.0f} deg")
+        links = {link.target: link for link in status.links}
+        said = _agent_says(status.hold_reason)
+        for src, dst in edges:
+            if src != agent:
+                continue
+            link = links.get(dst)
+            if link is None:
+                why.append(f"no margins for {dst}" + (f" ({agent} says: {said})" if said else ""))
+            elif not link.inside_approx:
+                why.append(f"{dst} outside s~ (margin {min(link.margins_m):.2f} m)")
+        if why:
+            waiting[agent] = ", ".join(why)
+    return waiting
+
+
+def _agent_says(hold_reason: str) -> str:
+    """An idle agent's hold reason without its ``not started`` (what would hold it)."""
+    parts = [p.strip() for p in hold_reason.split(";")]
+    return "; ".join(p for p in parts if p and p != "not started")

@@ -154,3 +154,47 @@ def test_px4_sih_agents_on_px4_positions_take_px4_velocity_others_the_filters(tm
                 assert "--velocity-source" not in argv, (cfg, argv)
             else:
                 assert argv[argv.index("--velocity-source") + 1] == want, (cfg, argv)
+
+
+def test_start_gate_names_what_the_agent_says_about_a_link_without_margins() -> None:
+    """A link with no margins (no fresh position in the agent's last step) is quoted with
+    the agent's own idle reason: at 32 UAVs on 2 cores the gate said only "no margins for
+    uav2" for 60 s, where the agents knew their neighbours' poses were stale."""
+    import math
+
+    from agents.launch.flight import start_gate_waiting
+    from swarm.config import load_scenario
+    from swarm.messages import AgentStatus, LinkStatus
+
+    sc = load_scenario("paper")
+    ids = sc.ids
+
+    def status(agent: str, links: tuple[LinkStatus, ...], reason: str,
+               yaw_off_deg: float = 0.0) -> AgentStatus:
+        yaw = sc.agents[sc.agent_index(agent)].yaw_rad + math.radians(yaw_off_deg)
+        return AgentStatus(agent=agent, t_ns=1, seq=0, mode="idle", hold_reason=reason,
+                           links=links, loop_hz=50.0, invalid={}, yaw_rad=yaw,
+                           yaw_mismatch=abs(yaw_off_deg) > 10.0)
+
+    def link(target: str, margin_m: float) -> LinkStatus:
+        return LinkStatus(target=target, sector=0, margins_m=(margin_m,) * 4,
+                          inside_sector=margin_m >= 0, inside_approx=margin_m >= 0,
+                          in_collision=False, energy=0.0)
+
+    statuses = {
+        "uav1": status("uav1", (link("uav2", 0.5),), "not started"),
+        "uav2": status("uav2", (), "not started; neighbour uav3 stale (0.93 s)"),
+        "uav3": status("uav3", (link("uav4", -0.2),), "not started", yaw_off_deg=40.0),
+        "uav4": None,
+    }
+    waiting = start_gate_waiting(sc, ids, statuses)
+    assert waiting == {
+        "uav2": "no margins for uav3 (uav2 says: neighbour uav3 stale (0.93 s))",
+        "uav3": "yaw 40 deg, the scenario's 0 +- 10 deg, uav4 outside s~ (margin -0.20 m)",
+        "uav4": "no status",
+    }
+    statuses["uav2"] = status("uav2", (), "not started")
+    assert start_gate_waiting(sc, ids, statuses)["uav2"] == "no margins for uav3"
+    ready = {a: status(a, tuple(link(ids[j], 0.3) for i, j in sc.edges if ids[i] == a),
+                       "not started") for a in ids}
+    assert start_gate_waiting(sc, ids, ready) == {}
