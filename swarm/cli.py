@@ -7,6 +7,8 @@ to modules, so ``swarm --help`` works without importing zenoh, pymavlink or mcap
 from __future__ import annotations
 
 import importlib
+import logging
+import os
 import sys
 from collections.abc import Sequence
 
@@ -94,5 +96,27 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 2
 
 
+def run() -> None:
+    """The process entry (the ``swarm`` script, ``python -m swarm.cli``): :func:`main`,
+    then the exit code, without Python's interpreter finalization.
+
+    Every command has closed its zenoh sessions, files and MAVLink links when ``main``
+    returns, but zenoh's native threads (and, in a host, a bridge's thread past its join
+    timeout) may still come back into Python. On Python < 3.14 a thread that takes the
+    GIL back while the interpreter finalizes is ended with ``pthread_exit``, whose forced
+    unwind through a Rust frame aborts the process (``FATAL: exception not rethrown``,
+    SIGABRT: a bridge host's exit code -6 once at the end of a 16-UAV run; PyO3 issues
+    #4874, #6084). Leaving with ``os._exit`` after flushing skips that window. An
+    exception out of ``main`` still exits the normal way, with its traceback."""
+    code = main()
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe: nothing left to say there
+            pass
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    raise SystemExit(main())
+    run()

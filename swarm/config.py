@@ -221,12 +221,19 @@ class WindConfig:
 class SafetyConfig:
     """Agent safety: data older than stale_s → HOLD; yaw mismatch flag threshold.
 
+    own_wait_s: an own position sample handled more than this after it was sent (it
+    waited in a backlog, behind a starved thread) is stepped as a HOLD. Tighter than
+    stale_s because a healthy agent handles its own sample within milliseconds, and
+    every 0.1 s of loop dead time costs the barrier margin (README "Limitations"), so a
+    starved agent must stop steering long before its inputs count as stale.
+
     hold_with_watchers: an agent also holds while an agent that senses it (an in-neighbour,
     i → me) holds, is idle or is silent: a held follower cannot follow, so the agent it
     keeps in view must not fly away from it. Holds so travel along the links to the leader.
     """
 
     stale_s: float = 0.5
+    own_wait_s: float = 0.15
     yaw_tolerance_rad: float = math.radians(10.0)
     hold_with_watchers: bool = True
 
@@ -732,9 +739,13 @@ def _wind(wt: _Table) -> WindConfig:
 def _safety(st: _Table) -> SafetyConfig:
     safety = SafetyConfig(
         stale_s=st.number("stale_s", 0.5, _positive),
+        own_wait_s=st.number("own_wait_s", 0.15, _positive),
         yaw_tolerance_rad=math.radians(st.number("yaw_tolerance_deg", 10.0, _positive)),
         hold_with_watchers=st.boolean("hold_with_watchers", True),
     )
+    if safety.own_wait_s > safety.stale_s:
+        raise st.err("own_wait_s", f"must be <= stale_s = {safety.stale_s:g} s (an own sample "
+                                   f"that old is stale), got {safety.own_wait_s:g}")
     st.finish()
     return safety
 
@@ -975,6 +986,7 @@ def dump_scenario(
         "",
         "[safety]",
         f"stale_s = {_fmt(base.safety.stale_s)}",
+        f"own_wait_s = {_fmt(base.safety.own_wait_s)}",
         f"yaw_tolerance_deg = {_fmt(math.degrees(base.safety.yaw_tolerance_rad))}",
         f"hold_with_watchers = {'true' if base.safety.hold_with_watchers else 'false'}",
     ]

@@ -113,6 +113,7 @@ class AgentPlan:
     on, else empty. watchers: the agents that sense this one and whose holds it follows
     (``safety.hold_with_watchers``; empty when that is off; see :func:`watchers_of`).
     yaw_rad: the scenario's yaw (rad, ENU from east); stale_s: ``safety.stale_s``;
+    own_wait_s: ``safety.own_wait_s``;
     altitude_m: the flight altitude; gate: the collision gate's sizing.
     """
 
@@ -132,6 +133,7 @@ class AgentPlan:
     filter_tau_s: float
     yaw_tolerance_rad: float
     stale_s: float
+    own_wait_s: float
     altitude_m: float
     gate: GateSpec
 
@@ -285,6 +287,7 @@ def _plan(
         filter_tau_s=scenario.filter_tau_s,
         yaw_tolerance_rad=safety.yaw_tolerance_rad,
         stale_s=safety.stale_s,
+        own_wait_s=safety.own_wait_s,
         altitude_m=scenario.altitude_m,
         gate=gate_spec(scenario),
     )

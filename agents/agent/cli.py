@@ -55,6 +55,14 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="S",
         help="age (s) after which data is stale (default: the scenario's safety.stale_s)",
     )
+    p.add_argument(
+        "--own-wait",
+        type=float,
+        default=None,
+        metavar="S",
+        help="an own sample handled more than S after it was sent holds the agent "
+             "(default: the scenario's safety.own_wait_s)",
+    )
     p.add_argument("--status-hz", type=float, default=5.0, help="status rate (default 5 Hz)")
     p.add_argument("--state-dir", type=Path, default=None, metavar="DIR",
                    help="where the crash-resume file lives, so that a restarted leader keeps "
@@ -119,6 +127,7 @@ def main(argv: Sequence[str] | None = None) -> int:
               "(the velocity comes with the autopilot's position)", file=sys.stderr)
         return 2
     kwargs = {"position_source": args.position_source, "stale_s": args.stale,
+              "own_wait_s": args.own_wait,
               "velocity_source": args.velocity_source,
               "status_hz": args.status_hz, "state_dir": state_dir}
     with stop_on_signals() as stop:

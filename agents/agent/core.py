@@ -35,9 +35,12 @@ Rules the core implements (documented here once; tests in tests/unit/test_daemon
   out-neighbour -> HOLD (reason names it); stale collision candidates are left out of
   the step (their old position is wrong). When fresh data returns the agent resumes by
   itself.
-- **Own sample old.** An own sample sent more than ``stale_s`` before it is handled (it
-  waited) is stepped as a HOLD with reason ``own position <age> s old (waited)`` (the
-  filter still advances; the start gate does not open on it).
+- **Own sample old.** An own sample sent more than ``own_wait_s`` (``safety.own_wait_s``,
+  0.15 s; at most ``stale_s``) before it is handled (it waited) is stepped as a HOLD
+  with reason ``own position <age> s old (waited)`` (the filter still advances; the
+  start gate does not open on it). A healthy agent handles its own sample within a few
+  ms; one that steps 0.1-0.4 s behind for seconds, still under ``stale_s``, spent a
+  16-UAV line's margin in CI before this limit.
 - **Own position stale.** When no own sample has been sent for ``stale_s`` (or none
   ever arrived), the runtime's timer publishes zero ``cmd``s at ``hold_rate_hz`` (10 Hz)
   so the bridge sees the hold; these timer commands carry ``src_t_ns = 0`` and an empty
@@ -158,6 +161,8 @@ class CoreConfig:
     yaw_tolerance_rad: float
     attraction_ids: tuple[str, ...] = ()
     stale_s: float = 0.5
+    #: an own sample handled more than this after it was sent holds (<= stale_s)
+    own_wait_s: float = 0.15
     position_source: str = "uwb"  # "uwb" | "mavlink"
     # the look-ahead's own velocity: "filter" (from the positions) | "autopilot" (the
     # state's local_vel_mps, with position_source "mavlink"; README "Flying PX4 SITL")
@@ -177,7 +182,7 @@ class CoreConfig:
             raise ValueError(
                 f"velocity_source must be 'filter', or 'autopilot' with position_source "
                 f"'mavlink', got {self.velocity_source!r} with {self.position_source!r}")
-        for name in ("stale_s", "hold_rate_hz", "status_hz"):
+        for name in ("stale_s", "own_wait_s", "hold_rate_hz", "status_hz"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
@@ -272,6 +277,7 @@ class AgentCore:
         self.yaw_rad = float(self.config.scenario_yaw_rad)
         self._last_z_m = float(self.config.altitude_m)
         self._stale_ns = round(self.config.stale_s * 1e9)
+        self._own_wait_ns = min(round(self.config.own_wait_s * 1e9), self._stale_ns)
         self._hold_period_ns = round(1e9 / self.config.hold_rate_hz)
         self._status_period_ns = round(1e9 / self.config.status_hz)
         self._subscribed = frozenset(self.config.subscribed_ids)
@@ -417,8 +423,9 @@ class AgentCore:
         sent_ns = self._clocks.observe(key, int(t_ns), mono_ns)
         nbr_m, nbr_v, nbr_seq, problems = self._fresh_neighbours(mono_ns)
         own_age_ns = mono_ns - sent_ns
-        if own_age_ns > self._stale_ns:
-            # it waited (a backlog, a starved thread): the vehicle is no longer there
+        if own_age_ns > self._own_wait_ns:
+            # it waited (a backlog, a starved thread): the vehicle is no longer there, and
+            # steering on it is dead time the barrier's margin pays for (README Limitations)
             problems.insert(0, f"own position {own_age_ns / 1e9:.2f} s old (waited)")
         reason = self._hold_reason(problems, (x, y), nbr_m, mono_ns)
         if self.start_t0_ns is not None and self._last_t_ns is not None:

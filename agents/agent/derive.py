@@ -34,11 +34,12 @@ def core_config(
     *,
     position_source: str = "uwb",
     stale_s: float | None = None,
+    own_wait_s: float | None = None,
     status_hz: float = 5.0,
     velocity_source: str = "filter",
 ) -> CoreConfig:
-    """The :class:`CoreConfig` of ``agent_id`` in ``scenario`` (stale_s None: the
-    scenario's), from its :func:`swarm.plan.plan_for`."""
+    """The :class:`CoreConfig` of ``agent_id`` in ``scenario`` (stale_s, own_wait_s
+    None: the scenario's), from its :func:`swarm.plan.plan_for`."""
     p = plan.plan_for(scenario, agent_id)
     return CoreConfig(
         agent_id=p.agent_id,
@@ -50,6 +51,7 @@ def core_config(
         attraction_ids=p.attraction_ids,
         yaw_tolerance_rad=p.yaw_tolerance_rad,
         stale_s=p.stale_s if stale_s is None else stale_s,
+        own_wait_s=p.own_wait_s if own_wait_s is None else own_wait_s,
         position_source=position_source,
         velocity_source=velocity_source,
         status_hz=status_hz,

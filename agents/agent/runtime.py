@@ -144,6 +144,7 @@ class AgentRuntime:
         bus: Any = None,
         position_source: str = "uwb",
         stale_s: float | None = None,
+        own_wait_s: float | None = None,
         status_hz: float = 5.0,
         state_dir: Path | None = None,
         velocity_source: str = "filter",
@@ -157,7 +158,8 @@ class AgentRuntime:
             raise ValueError(f"agent {agent_id}: give bus_options or a shared bus, not "
                              f"{'both' if bus is not None else 'neither'}")
         cfg = core_config(scenario, agent_id, position_source=position_source,
-                          stale_s=stale_s, status_hz=status_hz, velocity_source=velocity_source)
+                          stale_s=stale_s, own_wait_s=own_wait_s, status_hz=status_hz,
+                          velocity_source=velocity_source)
         self.config = cfg
         self.agent_id = agent_id
         self._bus_options = bus_options

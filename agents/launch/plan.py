@@ -356,7 +356,9 @@ class Planner:
         # The agents have no --speed: their limits are wall-clock seconds, so scale them
         # to keep their meaning in simulated time (x speed faster data).
         x = self.cfg.speed
-        agent_speed = ["--stale", repr(self.scenario.safety.stale_s / x)] if x != 1.0 else []
+        safety = self.scenario.safety
+        agent_speed = (["--stale", repr(safety.stale_s / x), "--own-wait",
+                        repr(safety.own_wait_s / x)] if x != 1.0 else [])
         if self.cfg.pack > 1:
             return self._agent_hosts(endpoint, agent_speed)
         return [self._proc(

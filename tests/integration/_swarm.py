@@ -386,7 +386,9 @@ class Swarm:
             "--tick-hz", repr(vehicle_tick_hz(self.speed)),
             "--trace", str(self.trace), *self._bus()),
             ready=lambda line: line.startswith('{"vehicles"')))
-        agent_speed = ["--stale", repr(self.stale_s)] if self.speed != 1.0 else []
+        agent_speed = (["--stale", repr(self.stale_s), "--own-wait",
+                        repr(self.sc.safety.own_wait_s / self.speed)]
+                       if self.speed != 1.0 else [])
         failsafe = (self.failsafe_timeout_s if self.failsafe_timeout_s is not None
                     else 2.0 / self.speed)
         bridge_speed = ["--cmd-timeout", repr(self.cmd_timeout_s), "--failsafe-timeout",

@@ -8,6 +8,7 @@ promptly carries ``T_OFFSET + mono``, the core maps it back with its SenderClock
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -241,6 +242,29 @@ def test_own_sample_that_waited_holds_and_prompt_delivery_resumes(scenario):
         out = own(core, k, mono, 4.5, 1.0)
     assert out.cmd.mode == "track" and out.cmd.reason == ""
     assert out.cmd.nbr_seq["uav3"] == 13
+
+
+@pytest.mark.parametrize(("waited_ms", "mode"), [(100, "track"), (160, "hold")])
+def test_own_sample_limit_is_own_wait_not_stale(scenario, waited_ms, mode):
+    # an own sample 0.16 s late is well under stale_s (0.5 s) but over own_wait_s (0.15 s):
+    # steering on it is dead time the barrier pays for, so it holds; 0.1 s late still tracks
+    assert scenario.safety.own_wait_s == 0.15 and scenario.safety.stale_s == 0.5
+    core = _tracking_uav2(scenario)
+    _deliver(core, scenario, 10, 0, 1000 * MS + waited_ms * MS)
+    out = own(core, 10, 1000 * MS + waited_ms * MS, 4.5, 1.0, t_ns=T_OFFSET + 1000 * MS)
+    assert out.cmd.mode == mode
+    if mode == "hold":
+        assert out.cmd.reason == f"own position {waited_ms / 1000:.2f} s old (waited)"
+
+
+def test_own_wait_beyond_stale_is_refused_naming_the_key(tmp_path):
+    from swarm.config import ConfigError, load_scenario
+
+    text = (Path(__file__).parents[2] / "swarm/scenarios/paper.toml").read_text()
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text.replace("[safety]", "[safety]\nown_wait_s = 0.8", 1))
+    with pytest.raises(ConfigError, match=r"safety\.own_wait_s.*<= stale_s"):
+        load_scenario(bad)
 
 
 def test_recovery_after_a_starved_stretch_without_help(scenario):
