@@ -17,9 +17,10 @@ on it (one agent and one bridge process per UAV, simulated vehicles, recorder) a
 the flight window's total CPU (every process, % of one core) divided by the number of
 UAVs. ``--json`` prints only the JSON object of each size (one line each).
 
-A size passes when every link held and the pipeline latency p99 over the flight (from
+A size passes when every link held, the pipeline latency p99 over the flight (from
 ``start`` to ``land``; the whole run's figure, start-up included, is printed beside it)
-is <= 10 ms.
+is <= 10 ms and nothing was lost on the must-not-lose keys (``lost``: uwb, pose, cmd,
+ctl; the latest-wins state and status may drop under congestion: ``lost_latest_wins``).
 """
 
 from __future__ import annotations
@@ -217,7 +218,7 @@ def run_up(up_args: Sequence[str], *, sampler_for: Callable[[int], Any], timeout
 
 def run_one(n: int, duration_s: float, out_root: Path, up_args: Sequence[str] = (), *,
             layout: str = "grid", spacing_m: float | None = None,
-            pack: str = "1") -> dict[str, Any]:
+            pack: str = "auto") -> dict[str, Any]:
     out_root.mkdir(parents=True, exist_ok=True)
     scenario = out_root / f"swarm{n}-{layout}.toml"
     spacing = ["--spacing", repr(spacing_m)] if spacing_m is not None else []
@@ -225,7 +226,7 @@ def run_one(n: int, duration_s: float, out_root: Path, up_args: Sequence[str] = 
                     "--layout", layout, *spacing, "--out", str(scenario)],
                    check=True, capture_output=True, timeout=120)
     run_dir = out_root / f"run{n}-{layout}"
-    pack_args = ["--pack", pack] if pack != "1" else []
+    pack_args = ["--pack", pack]
     run = run_up([str(scenario), "--duration", str(duration_s), "--out", str(run_dir),
                   *pack_args, *up_args],
                  sampler_for=CpuSampler, timeout_s=600 + 20 * n, name="scale-bench")
@@ -243,15 +244,31 @@ def run_one(n: int, duration_s: float, out_root: Path, up_args: Sequence[str] = 
     result["failures"] = last.get("failures")
     result["events"] = verdict.get("events")
     loss = verdict.get("loss") or {}
-    # status is latest-wins (may drop under congestion); the rest must not be lost
-    result["lost"] = sum(v.get("lost", 0) for k, v in loss.items() if not k.endswith("/status"))
+    result["lost"], result["lost_latest_wins"] = loss_totals(loss)
     result["received"] = sum(v.get("received", 0) for v in loss.values())
     result["latency_ms"] = verdict.get("latency_ms") or {}
     mcap_path = run_dir / "run.mcap"
     result["flight_latency_ms"] = flight_latency_ms(mcap_path) if mcap_path.is_file() else None
     p99 = (result["flight_latency_ms"] or {}).get("p99")
-    result["pass"] = bool(result["links_held"] and p99 is not None and p99 <= P99_LIMIT_MS)
+    result["pass"] = bool(result["links_held"] and p99 is not None and p99 <= P99_LIMIT_MS
+                          and result["lost"] == 0)
     return result
+
+
+def loss_totals(loss: dict[str, dict[str, int]]) -> tuple[int, int]:
+    """(lost on the must-not-lose keys, lost on the latest-wins ones) of a report's
+    ``loss`` table (key -> {"lost": n, ...}): uwb, pose, cmd and ctl must not lose a
+    sample (:data:`swarm.bus.RELIABLE_KINDS`); state and status may drop under congestion."""
+    from swarm.bus import reliable_for_key
+
+    must = latest = 0
+    for key, row in loss.items():
+        n = int(row.get("lost", 0))
+        if reliable_for_key(key):
+            must += n
+        else:
+            latest += n
+    return must, latest
 
 
 def _line(r: dict[str, Any]) -> str:
@@ -279,8 +296,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--layout", choices=("grid", "line"), default="grid",
                    help="swarm scenario new --layout (default grid)")
     p.add_argument("--spacing", type=float, default=None, help="swarm scenario new --spacing, m")
-    p.add_argument("--pack", default="1", metavar="K|auto",
-                   help="swarm up --pack: agents and bridges per host process (default 1)")
+    p.add_argument("--pack", default="auto", metavar="K|auto",
+                   help="swarm up --pack: agents and bridges per host process (default auto, "
+                        "swarm up's default)")
     p.add_argument("--json", action="store_true",
                    help="print only one JSON object per size (no figure line)")
     p.add_argument("--up-arg", action="append", default=[], metavar="ARG",

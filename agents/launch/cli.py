@@ -89,10 +89,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--start-gate-timeout", type=float, default=60.0,
                    help="bound on waiting after take-off until every agent's yaw is within "
                         "tolerance and its targets inside s~, s (default 60)")
-    p.add_argument("--pack", default="1", metavar="K|auto",
+    p.add_argument("--pack", default="auto", metavar="K|auto",
                    help="agents and bridges per host process, each host on one zenoh session "
-                   "(default 1: "
-                   "one process per agent, as on real UAVs; auto: 1 up to "
+                   "(1: one process per agent, as on real UAVs; auto, the default: 1 up to "
                    f"{PACK_SINGLE_MAX_UAVS} UAVs, else about {PACK_HOSTS_PER_CORE} hosts "
                    "per core)")
     from logs.foxglove_live import add_foxglove_arguments
@@ -118,7 +117,8 @@ def config_from_args(ns: argparse.Namespace) -> UpConfig:
     mavlink = _parse_mavlink(ns.mavlink, scenario.ids)
     router = ns.router or (not ns.mesh and len(scenario.ids) >= ROUTER_MIN_UAVS)
     sitl_binary, sitl_defaults, px4_dir = _sitl_args(ns, scenario, mavlink)
-    pack = _pack_arg(ns.pack, len(scenario.ids))
+    # --secure runs each agent with its own identity: auto means one per process then
+    pack = 1 if ns.secure and ns.pack == "auto" else _pack_arg(ns.pack, len(scenario.ids))
     if pack > 1 and ns.secure:
         raise ValueError("--pack > 1 and --secure exclude each other (an agent host would "
                          "need every one of its agents' identities)")

@@ -91,6 +91,27 @@ def test_pack_auto_rule_and_flag() -> None:
             _pack_arg(bad, 4)
 
 
+def test_pack_defaults_to_auto_and_secure_keeps_one_per_process(tmp_path) -> None:
+    import os
+
+    import pytest
+
+    from agents.launch.cli import build_parser, config_from_args
+    from agents.launch.plan import auto_pack
+    from swarm.tools import scenario_new_main
+
+    big = tmp_path / "line16.toml"
+    assert scenario_new_main(["--agents", "16", "--layout", "line", "--out", str(big)]) == 0
+    cfg = config_from_args(build_parser().parse_args([str(big)]))
+    assert cfg.pack == auto_pack(16, os.cpu_count()) > 1
+    assert config_from_args(build_parser().parse_args(["paper"])).pack == 1
+    # --secure: each agent has its own identity, so auto is one agent per process, and an
+    # explicit K > 1 is refused
+    assert config_from_args(build_parser().parse_args([str(big), "--secure"])).pack == 1
+    with pytest.raises(ValueError, match="--pack > 1 and --secure"):
+        config_from_args(build_parser().parse_args([str(big), "--secure", "--pack", "2"]))
+
+
 def test_a_dead_host_reports_its_agents_dead(tmp_path) -> None:
     import sys
 
@@ -198,3 +219,15 @@ def test_start_gate_names_what_the_agent_says_about_a_link_without_margins() -> 
     ready = {a: status(a, tuple(link(ids[j], 0.3) for i, j in sc.edges if ids[i] == a),
                        "not started") for a in ids}
     assert start_gate_waiting(sc, ids, ready) == {}
+
+
+def test_scale_bench_counts_loss_on_the_must_not_lose_keys_only() -> None:
+    from agents.bench.scale import loss_totals
+
+    loss = {"swarm/s/uav1/cmd": {"lost": 2, "received": 9},
+            "swarm/s/uav1/pose": {"lost": 0, "received": 9},
+            "swarm/s/uav2/uwb": {"lost": 1, "received": 9},
+            "swarm/s/uav1/state": {"lost": 7, "received": 9},
+            "swarm/s/uav1/status": {"lost": 5, "received": 9}}
+    assert loss_totals(loss) == (3, 12)
+    assert loss_totals({}) == (0, 0)
