@@ -145,8 +145,10 @@ _NO_MARGINS = (math.nan, math.nan, math.nan, math.nan)
 class AgentController:
     """The per-agent control step (filter → law → saturation), pure and deterministic.
 
-    State: the EMA filter of the own position, the previous output (for the accel limit)
-    and the time of the previous step. Same inputs in the same order give the same
+    State: the EMA filter of the own position, the previous output (for the accel limit;
+    after a hold, the velocity estimate instead: the first tracked step ramps from what
+    the vehicle does, not from the hold's zero) and the time of the previous step.
+    Same inputs in the same order give the same
     outputs bit for bit (the daemon and ``swarm replay --verify`` both rely on that).
     :func:`swarm.plan.controller_for` builds it from a scenario's agent plan.
     """
@@ -250,6 +252,7 @@ class AgentController:
         self._ft_ns: int | None = None
         self._ux = 0.0
         self._uy = 0.0
+        self._held = False
         self._last_step_ns: int | None = None
 
     def _filter(self, t_ns: int, zx: float, zy: float) -> None:
@@ -333,10 +336,19 @@ class AgentController:
 
         saturated = False
         if mode == "track":
+            if self._held:
+                # Resume from the velocity the vehicle has, not from the hold's zero: a
+                # hold of a step or two (a late sample) barely slows the vehicle, and
+                # ramping up from zero at a_max after it left a follower ~0.5 m behind
+                # each time (a speed-4 soak: 285 short holds, every link broke).
+                sp = math.hypot(vx, vy)
+                f = 1.0 if sp <= self.params.v_max_mps else self.params.v_max_mps / sp
+                self._ux, self._uy = vx * f, vy * f
             ox, oy, saturated = saturate_xy(ux, uy, self._ux, self._uy, dt_s, self.params)
         else:
             ox = oy = 0.0
         self._ux, self._uy = ox, oy
+        self._held = mode == "hold"
         return _step_result(
             cmd_xy_mps=(ox, oy),
             mode=mode,

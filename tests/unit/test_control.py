@@ -468,6 +468,35 @@ def test_controller_hold_idle_and_missing_neighbour():
     assert r.mode == "hold" and "own position" in r.reason
 
 
+def test_after_a_short_hold_the_command_ramps_from_the_vehicles_velocity():
+    # a leader flying at 1 m/s (its positions advance so): one held step (a late sample)
+    # must not send it back to a ramp from zero, which left followers behind after each
+    ctl, _, _ = _controller(k=2, reference=C.Reference.constant((1.0, 0.0)), role="leader",
+                            filter_tau_s=0.0)
+    nbrs = {"t0": (4.0, 0.0), "t1": (0.0, 4.0)}
+    dt_ns, t, x = 20_000_000, 0, 0.0
+    for _ in range(150):
+        t += dt_ns
+        x += 1.0 * dt_ns * 1e-9
+        live = {k: (v[0] + x, v[1]) for k, v in nbrs.items()}
+        r = ctl.step(t_ns=t, own_pos_m=(x, 0.0), neighbours_m=live, yaw_rad=0.0, t_ref_s=t * 1e-9)
+    assert r.mode == "track" and r.vel_est_mps[0] == pytest.approx(1.0, abs=1e-6)
+    t += dt_ns
+    x += 1.0 * dt_ns * 1e-9
+    live = {k: (v[0] + x, v[1]) for k, v in nbrs.items()}
+    held = ctl.step(t_ns=t, own_pos_m=(x, 0.0), neighbours_m=live, yaw_rad=0.0,
+                    hold_reason="own position 0.20 s old (waited)")
+    assert held.mode == "hold" and np.all(held.cmd_mps == 0)
+    t += dt_ns
+    x += 0.99 * dt_ns * 1e-9  # the vehicle barely slowed in one step
+    live = {k: (v[0] + x, v[1]) for k, v in nbrs.items()}
+    r = ctl.step(t_ns=t, own_pos_m=(x, 0.0), neighbours_m=live, yaw_rad=0.0, t_ref_s=t * 1e-9)
+    assert r.mode == "track"
+    # within one limiter step of the velocity the vehicle has (0.99 m/s), not of zero
+    assert abs(r.cmd_mps[0] - r.vel_est_mps[0]) <= PARAMS.a_max_mps2 * 0.02 + 1e-9
+    assert r.cmd_mps[0] > 0.9
+
+
 def test_controller_deterministic():
     rng = np.random.default_rng(11)
     inputs = []
