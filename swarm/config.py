@@ -221,11 +221,13 @@ class WindConfig:
 class SafetyConfig:
     """Agent safety: data older than stale_s → HOLD; yaw mismatch flag threshold.
 
-    own_wait_s: an own position sample handled more than this after it was sent (it
-    waited in a backlog, behind a starved thread) is stepped as a HOLD. Tighter than
-    stale_s because a healthy agent handles its own sample within milliseconds, and
-    every 0.1 s of loop dead time costs the barrier margin (README "Limitations"), so a
-    starved agent must stop steering long before its inputs count as stale.
+    own_wait_s: once own position samples have been handled more than this after they
+    were sent (they waited in a backlog, behind a starved thread) for this long, the
+    agent holds (a run of late samples ends with one back under half of it; one late
+    sample is jitter and tracks). Tighter than stale_s because a healthy agent handles
+    its own sample within milliseconds, and every 0.1 s of loop dead time costs the
+    barrier margin (README "Limitations"), so a starved agent must stop steering long
+    before its inputs count as stale.
 
     hold_with_watchers: an agent also holds while an agent that senses it (an in-neighbour,
     i → me) holds, is idle or is silent: a held follower cannot follow, so the agent it

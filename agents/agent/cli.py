@@ -60,8 +60,8 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=None,
         metavar="S",
-        help="an own sample handled more than S after it was sent holds the agent "
-             "(default: the scenario's safety.own_wait_s)",
+        help="own samples handled more than S after they were sent, for S on end, hold "
+             "the agent (default: the scenario's safety.own_wait_s)",
     )
     p.add_argument("--status-hz", type=float, default=5.0, help="status rate (default 5 Hz)")
     p.add_argument("--state-dir", type=Path, default=None, metavar="DIR",

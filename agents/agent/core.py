@@ -35,12 +35,17 @@ Rules the core implements (documented here once; tests in tests/unit/test_daemon
   out-neighbour -> HOLD (reason names it); stale collision candidates are left out of
   the step (their old position is wrong). When fresh data returns the agent resumes by
   itself.
-- **Own sample old.** An own sample sent more than ``own_wait_s`` (``safety.own_wait_s``,
-  0.15 s; at most ``stale_s``) before it is handled (it waited) is stepped as a HOLD
-  with reason ``own position <age> s old (waited)`` (the filter still advances; the
-  start gate does not open on it). A healthy agent handles its own sample within a few
-  ms; one that steps 0.1-0.4 s behind for seconds, still under ``stale_s``, spent a
-  16-UAV line's margin in CI before this limit.
+- **Own sample old.** An own sample sent more than ``stale_s`` before it is handled, or
+  one in a run of late own samples that has lasted ``own_wait_s`` (``safety.own_wait_s``,
+  0.15 s; at most ``stale_s``; a run starts with a sample that waited more than
+  ``own_wait_s`` and ends with one back under half of it) is stepped as a HOLD with
+  reason ``own position <age> s old (waited)`` (the filter still advances; the start
+  gate does not open on it). A single late sample or a burst that drains sooner tracks:
+  a speed-4 soak on a saturated machine, holding on every late sample, counted 1324
+  holds (each travels along the links to the leader) and broke its links. A healthy
+  agent handles its own sample within a few ms; one that steps 0.1-0.4 s behind for
+  seconds, still under ``stale_s``, spent a 16-UAV line's margin in CI before this
+  limit.
 - **Own position stale.** When no own sample has been sent for ``stale_s`` (or none
   ever arrived), the runtime's timer publishes zero ``cmd``s at ``hold_rate_hz`` (10 Hz)
   so the bridge sees the hold; these timer commands carry ``src_t_ns = 0`` and an empty
@@ -257,6 +262,8 @@ class AgentCore:
     _last_t_ns: int | None = None
     #: send time of the last stepped own sample on the monotonic clock (SenderClocks)
     _last_own_mono_ns: int | None = None
+    #: send time of the first own sample of the current run of late ones (None: prompt)
+    _late_since_ns: int | None = None
     #: per input key: its sender's clock mapped onto ours (ages include waiting)
     _clocks: SenderClocks = field(default_factory=SenderClocks)
     _boot_mono_ns: int | None = None
@@ -423,7 +430,7 @@ class AgentCore:
         sent_ns = self._clocks.observe(key, int(t_ns), mono_ns)
         nbr_m, nbr_v, nbr_seq, problems = self._fresh_neighbours(mono_ns)
         own_age_ns = mono_ns - sent_ns
-        if own_age_ns > self._own_wait_ns:
+        if self._own_waited(own_age_ns, sent_ns):
             # it waited (a backlog, a starved thread): the vehicle is no longer there, and
             # steering on it is dead time the barrier's margin pays for (README Limitations)
             problems.insert(0, f"own position {own_age_ns / 1e9:.2f} s old (waited)")
@@ -456,6 +463,22 @@ class AgentCore:
             out_reason = f"{out_reason}; {reason}"  # say what would hold it once started
         self._last_mode, self._last_reason = mode, out_reason
         return self._step_output(result, t_ns, z, nbr_seq, wall_ns, own_age_ns=own_age_ns)
+
+    def _own_waited(self, own_age_ns: int, sent_ns: int) -> bool:
+        """Whether the own sample sent at ``sent_ns`` and ``own_age_ns`` old when handled
+        holds: older than ``stale_s``, or in a run of late samples (the first more than
+        ``own_wait_s`` old, none since back under half of it) that has lasted
+        ``own_wait_s`` of send time. One late sample, or a burst that drains within
+        ``own_wait_s``, is scheduling jitter and costs less margin than a hold, which
+        travels up the links to the leader; a starvation lasts and holds."""
+        if own_age_ns > self._own_wait_ns and self._late_since_ns is None:
+            self._late_since_ns = sent_ns
+        elif own_age_ns <= self._own_wait_ns // 2:
+            self._late_since_ns = None
+        if own_age_ns > self._stale_ns:
+            return True
+        return (self._late_since_ns is not None and own_age_ns > self._own_wait_ns // 2
+                and sent_ns - self._late_since_ns >= self._own_wait_ns)
 
     def _paused_ns(self, dt_ns: int) -> int:
         """How much of the ``dt_ns`` since the previous stepped sample the leader

@@ -244,17 +244,49 @@ def test_own_sample_that_waited_holds_and_prompt_delivery_resumes(scenario):
     assert out.cmd.nbr_seq["uav3"] == 13
 
 
-@pytest.mark.parametrize(("waited_ms", "mode"), [(100, "track"), (160, "hold")])
-def test_own_sample_limit_is_own_wait_not_stale(scenario, waited_ms, mode):
-    # an own sample 0.16 s late is well under stale_s (0.5 s) but over own_wait_s (0.15 s):
-    # steering on it is dead time the barrier pays for, so it holds; 0.1 s late still tracks
+def _own_run(core, scenario, waits_ms, *, first_seq=10, first_sent_ms=1000):
+    """Own samples every 20 ms of send time from ``first_sent_ms``, the k-th handled
+    ``waits_ms[k]`` after it was sent (neighbours prompt); the cmd modes and reasons."""
+    outs = []
+    for k, wait_ms in enumerate(waits_ms):
+        sent = (first_sent_ms + 20 * k) * MS
+        handled = sent + wait_ms * MS
+        _deliver(core, scenario, first_seq + k, 0, handled)
+        out = own(core, first_seq + k, handled, 4.5, 1.0, t_ns=T_OFFSET + sent)
+        outs.append((out.cmd.mode, out.cmd.reason))
+    return outs
+
+
+def test_a_single_late_own_sample_under_stale_tracks(scenario):
+    # 0.16 s is over own_wait_s (0.15 s) but under stale_s (0.5 s): one such sample is
+    # scheduling jitter, and holding on it would cost more margin than steering on it
     assert scenario.safety.own_wait_s == 0.15 and scenario.safety.stale_s == 0.5
+    outs = _own_run(_tracking_uav2(scenario), scenario, [160, 5, 160, 2, 2])
+    assert [m for m, _ in outs] == ["track"] * 5
+
+
+def test_a_run_of_late_own_samples_holds_once_it_lasts_own_wait(scenario):
+    # a starved agent: every own sample 0.1-0.4 s late (under stale_s). The run starts
+    # at the first one over 0.15 s; samples at 0.1 s (over half of own_wait_s) do not
+    # end it; from 0.15 s of send time into the run it holds, naming the wait
+    waits = [160, 100, 250, 400, 100, 200, 300, 100, 200, 350]
+    outs = _own_run(_tracking_uav2(scenario), scenario, waits)
+    modes = [m for m, _ in outs]
+    assert modes[:8] == ["track"] * 8  # sample 7 was sent 140 ms after the first late one
+    assert modes[8:] == ["hold", "hold"]
+    assert outs[8][1] == "own position 0.20 s old (waited)"
+    assert outs[9][1] == "own position 0.35 s old (waited)"
+
+
+def test_a_prompt_own_sample_ends_the_run_and_over_stale_holds_at_once(scenario):
     core = _tracking_uav2(scenario)
-    _deliver(core, scenario, 10, 0, 1000 * MS + waited_ms * MS)
-    out = own(core, 10, 1000 * MS + waited_ms * MS, 4.5, 1.0, t_ns=T_OFFSET + 1000 * MS)
-    assert out.cmd.mode == mode
-    if mode == "hold":
-        assert out.cmd.reason == f"own position {waited_ms / 1000:.2f} s old (waited)"
+    # late samples for 0.14 s, then one back under 75 ms (half of own_wait_s): the run
+    # ends, and the late ones after it start a new one, not yet own_wait_s long
+    outs = _own_run(core, scenario, [200] * 8 + [70] + [200] * 7)
+    assert {m for m, _ in outs} == {"track"}
+    # over stale_s needs no run: it holds on the first such sample
+    outs = _own_run(core, scenario, [2, 520], first_seq=40, first_sent_ms=2000)
+    assert outs == [("track", ""), ("hold", "own position 0.52 s old (waited)")]
 
 
 def test_own_wait_beyond_stale_is_refused_naming_the_key(tmp_path):
