@@ -385,3 +385,14 @@ class SenderClocks:
         """The sender's clock rate (its s per our s), None before its first message."""
         est = self._est.get(sender)
         return None if est is None else est.rate
+
+    def describe(self, sender: str) -> str:
+        """The sender's mapping in words, for a log line: rate, fitted or prior, offset,
+        restarts and refused fits."""
+        est = self._est.get(sender)
+        if est is None:
+            return "no message yet"
+        offset = est.offset_ns
+        return (f"clock rate {est.rate:.4g} {'fitted' if est.fitted else 'prior'}, offset "
+                f"{0.0 if offset is None else offset / 1e9:.3f} s, {est.restarts} restarts, "
+                f"{est.refused} refused fits")

@@ -16,6 +16,10 @@ Rules the core implements (documented here once; tests in tests/unit/test_daemon
   not newer than the last stepped one (replayed / reordered), whose ``agent`` field is
   not this agent, or whose position is implausible (``|x| > 1e5 m``) is dropped and
   counted as invalid on its key.
+- **Stragglers.** A neighbour pose or watcher cmd older than the one kept (its seq and
+  its stamp both not newer) is dropped and counted as invalid on its key: a sample
+  delivered late, after a newer one, must not make the neighbour look stale or move it
+  back, nor, over 1 s old, pass for a clock step that restarts the clock mapping.
 - **Neighbours.** The out-neighbours of the sensing graph are required; with collision
   avoidance enabled every other agent of the scenario is a collision candidate (the
   simplest correct choice: anybody may come within R_c), so the runtime subscribes the
@@ -126,6 +130,8 @@ __all__ = [
 ]
 
 log = logging.getLogger("swarm.agent")
+#: a stale out-neighbour is explained in the log at most this often, ns
+STALE_LOG_NS = 10_000_000_000
 
 #: Positions beyond this (m, any axis) are taken as garbage, not as a place to fly to.
 PLAUSIBLE_POS_M = 1.0e5
@@ -218,12 +224,23 @@ class _Nbr:
     vel_mps: tuple[float, float]
     seq: int
     sent_mono_ns: int  # send time on this process's monotonic clock (SenderClocks)
+    handled_mono_ns: int  # when it was handled, on the same clock
+    t_ns: int  # its stamp, on its sender's clock
 
 
 @dataclass
 class _Watcher:
     mode: str
     sent_mono_ns: int
+    seq: int
+    t_ns: int
+
+
+def _straggler(last: _Nbr | _Watcher | None, seq: int, t_ns: int) -> bool:
+    """Whether a message (``seq``, sender stamp ``t_ns``) is older than ``last``, the one
+    kept: a copy delivered late. Both must be older: a restarted sender counts its seq
+    from 0 again, a sender clock stepped back stamps older times with newer seqs."""
+    return last is not None and seq <= last.seq and t_ns <= last.t_ns
 
 
 @dataclass
@@ -266,6 +283,8 @@ class AgentCore:
     _late_since_ns: int | None = None
     #: per input key: its sender's clock mapped onto ours (ages include waiting)
     _clocks: SenderClocks = field(default_factory=SenderClocks)
+    #: out-neighbour -> when its stale pose was last explained in the log
+    _stale_logged: dict[str, int] = field(default_factory=dict)
     _boot_mono_ns: int | None = None
     _next_hold_mono_ns: int = 0
     _next_status_mono_ns: int = 0
@@ -353,8 +372,15 @@ class AgentCore:
             self.count_invalid(key)
             return
         vx, vy = float(msg.vel_mps[0]), float(msg.vel_mps[1])
-        sent_ns = self._clocks.observe(key, int(msg.t_ns), mono_ns)
-        self._nbrs[sender] = _Nbr((x, y), (vx, vy), int(msg.seq), sent_ns)
+        seq, t_ns = int(msg.seq), int(msg.t_ns)
+        if _straggler(self._nbrs.get(sender), seq, t_ns):
+            # delivered late, after a newer one (another route, a replay): the newer
+            # position stays, and the clock mapping does not see it (one over 1 s old
+            # would look like a clock step); dropped, like a reordered own sample
+            self.count_invalid(key)
+            return
+        sent_ns = self._clocks.observe(key, t_ns, mono_ns)
+        self._nbrs[sender] = _Nbr((x, y), (vx, vy), seq, sent_ns, mono_ns, t_ns)
 
     def on_watcher_cmd(self, key: str, msg: VelocityCmd, mono_ns: int) -> None:
         """A watcher's ``VelocityCmd`` handled at ``mono_ns``: its mode and send time."""
@@ -362,8 +388,12 @@ class AgentCore:
         if sender != msg.agent:
             self.count_invalid(key)
             return
-        self._watch[sender] = _Watcher(str(msg.mode),
-                                       self._clocks.observe(key, int(msg.t_ns), mono_ns))
+        seq, t_ns = int(msg.seq), int(msg.t_ns)
+        if _straggler(self._watch.get(sender), seq, t_ns):
+            self.count_invalid(key)  # the newer mode stays (see on_pose)
+            return
+        self._watch[sender] = _Watcher(str(msg.mode), self._clocks.observe(key, t_ns, mono_ns),
+                                       seq, t_ns)
 
     def _watcher_problems(self, mono_ns: int) -> list[str]:
         out = []
@@ -511,9 +541,23 @@ class AgentCore:
                     continue
                 if j in cfg.out_targets:
                     problems.append(f"neighbour {j} stale ({age_ns / 1e9:.2f} s)")
+                    self._say_stale(j, nb, mono_ns)
             elif j in cfg.out_targets:
                 problems.append(f"neighbour {j} missing")
         return nbr_m, nbr_v, nbr_seq, problems
+
+    def _say_stale(self, j: str, nb: _Nbr, mono_ns: int) -> None:
+        """Log, once per stretch, why out-neighbour ``j``'s pose is stale: whether it
+        stopped coming (handled long ago) or comes but old (sent long ago), and how its
+        sender's clock is mapped; a hold that lasts needs this to be diagnosed."""
+        if j in self._stale_logged and mono_ns - self._stale_logged[j] < STALE_LOG_NS:
+            return
+        self._stale_logged[j] = mono_ns
+        key = keys.agent_key(self.config.swarm, j, "pose")
+        log.warning("%s: neighbour %s stale: last pose seq %d sent %.3f s ago, handled "
+                    "%.3f s ago (%s)", self.config.agent_id, j, nb.seq,
+                    (mono_ns - nb.sent_mono_ns) / 1e9, (mono_ns - nb.handled_mono_ns) / 1e9,
+                    self._clocks.describe(key))
 
     def _hold_reason(
         self, problems: list[str], own_xy: tuple[float, float],

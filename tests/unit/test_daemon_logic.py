@@ -7,6 +7,7 @@ promptly carries ``T_OFFSET + mono``, the core maps it back with its SenderClock
 
 from __future__ import annotations
 
+import logging
 import math
 from pathlib import Path
 
@@ -843,3 +844,47 @@ def test_replay_verify_feeds_back_the_autopilot_velocity(scenario, tmp_path):
     assert ok.steps == 20 and ok.skipped == 0 and not ok.problems, ok
     assert ok.max_deviation_mps <= 1e-12, ok
     assert lie.steps == 20 and lie.max_deviation_mps > 1e-4, lie
+
+
+def test_a_straggler_pose_or_cmd_does_not_replace_a_newer_one(scenario):
+    # uav3's pose 10 (sent 1.0 s) is kept; its pose 4, sent 0.9 s earlier, delivered
+    # after it (another route, a late copy), would make uav3 look 0.9 s old: dropped
+    core = _tracking_uav2(scenario)
+    _deliver(core, scenario, 10, 0, 1000 * MS)
+    k3, k1 = key("uav3", "pose"), key("uav1", "cmd")
+    core.handle("pose", k3, pose("uav3", 4, 9.0, -0.5, mono=100 * MS), 1005 * MS, 0)
+    core.handle("watch", k1, watcher_cmd("uav1", 4, "hold", mono=100 * MS), 1005 * MS, 0)
+    out = own(core, 10, 1010 * MS, 4.5, 1.0)
+    assert out.cmd.mode == "track" and out.cmd.reason == ""
+    assert out.cmd.nbr_seq["uav3"] == 10
+    assert core.invalid[k3] == 1 and core.invalid[k1] == 1
+    # one 2.5 s late would, mapped, pass for a clock step (a fresh start: age 0)
+    _deliver(core, scenario, 11, 0, 3000 * MS)
+    core.handle("pose", k3, pose("uav3", 5, 9.0, -0.5, mono=500 * MS), 3005 * MS, 0)
+    out = own(core, 11, 3010 * MS, 4.5, 1.0)
+    assert out.cmd.mode == "track" and out.cmd.nbr_seq["uav3"] == 11
+    assert core.invalid[k3] == 2
+    # a restarted uav3 counts from seq 0 again, with newer stamps: taken
+    core.handle("pose", k3, pose("uav3", 0, 9.0, -0.5, mono=3015 * MS), 3015 * MS, 0)
+    out = own(core, 12, 3020 * MS, 4.5, 1.0)
+    assert out.cmd.mode == "track" and out.cmd.nbr_seq["uav3"] == 0
+    assert core.invalid[k3] == 2
+
+
+def test_a_stale_out_neighbour_is_explained_in_the_log(scenario, caplog):
+    # uav3's poses stop coming: the hold names it, and the log says that it was
+    # handled long ago (not delivered old) and how its clock is mapped, once a stretch
+    core = _tracking_uav2(scenario)
+    _deliver(core, scenario, 10, 0, 1000 * MS)
+    with caplog.at_level(logging.WARNING, logger="swarm.agent"):
+        for k in range(11, 15):
+            mono = 1000 * MS + (k - 10) * 200 * MS
+            for a in ("uav1", "uav4"):
+                nbr(core, a, k, mono, next(x.start_pos_m for x in scenario.agents if x.id == a))
+            out = own(core, k, mono, 4.5, 1.0)
+    assert out.cmd.mode == "hold" and out.cmd.reason == "neighbour uav3 stale (0.80 s)"
+    lines = [r.getMessage() for r in caplog.records if "stale" in r.getMessage()]
+    assert len(lines) == 1, lines  # once a stretch, not once a step
+    assert lines[0].startswith("uav2: neighbour uav3 stale: last pose seq 10 sent 0.600 s "
+                               "ago, handled 0.600 s ago (clock rate 1 prior, offset ")
+    assert lines[0].endswith(" s, 0 restarts, 0 refused fits)")
