@@ -19,7 +19,9 @@ Rules the core implements (documented here once; tests in tests/unit/test_daemon
 - **Stragglers.** A neighbour pose or watcher cmd older than the one kept (its seq and
   its stamp both not newer) is dropped and counted as invalid on its key: a sample
   delivered late, after a newer one, must not make the neighbour look stale or move it
-  back, nor, over 1 s old, pass for a clock step that restarts the clock mapping.
+  back, nor, over 1 s old, pass for a clock step that restarts the clock mapping. One
+  stamped more than 10 s before the kept one is a sender restarted with its clock set
+  back, and is taken.
 - **Neighbours.** The out-neighbours of the sensing graph are required; with collision
   avoidance enabled every other agent of the scenario is a collision candidate (the
   simplest correct choice: anybody may come within R_c), so the runtime subscribes the
@@ -132,6 +134,10 @@ __all__ = [
 log = logging.getLogger("swarm.agent")
 #: a stale out-neighbour is explained in the log at most this often, ns
 STALE_LOG_NS = 10_000_000_000
+#: a neighbour message stamped at most this much before the kept one, with no newer
+#: seq, is a late copy and dropped; one older still is a sender restarted with its
+#: clock set back, and taken (its clock mapping starts afresh), ns
+STRAGGLER_MAX_NS = 10_000_000_000
 
 #: Positions beyond this (m, any axis) are taken as garbage, not as a place to fly to.
 PLAUSIBLE_POS_M = 1.0e5
@@ -239,8 +245,11 @@ class _Watcher:
 def _straggler(last: _Nbr | _Watcher | None, seq: int, t_ns: int) -> bool:
     """Whether a message (``seq``, sender stamp ``t_ns``) is older than ``last``, the one
     kept: a copy delivered late. Both must be older: a restarted sender counts its seq
-    from 0 again, a sender clock stepped back stamps older times with newer seqs."""
-    return last is not None and seq <= last.seq and t_ns <= last.t_ns
+    from 0 again, a sender clock stepped back stamps older times with newer seqs. A
+    stamp more than :data:`STRAGGLER_MAX_NS` older is a sender that restarted with its
+    clock set back (a companion computer before its time sync), not a late copy."""
+    return (last is not None and seq <= last.seq
+            and 0 <= last.t_ns - t_ns <= STRAGGLER_MAX_NS)
 
 
 @dataclass

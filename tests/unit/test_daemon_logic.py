@@ -869,6 +869,14 @@ def test_a_straggler_pose_or_cmd_does_not_replace_a_newer_one(scenario):
     out = own(core, 12, 3020 * MS, 4.5, 1.0)
     assert out.cmd.mode == "track" and out.cmd.nbr_seq["uav3"] == 0
     assert core.invalid[k3] == 2
+    # at seq 7, restarted again with its clock set back an hour (no time sync yet):
+    # taken, the clock mapping starts afresh, and it is fresh
+    core.handle("pose", k3, pose("uav3", 7, 9.0, -0.5, mono=3022 * MS), 3022 * MS, 0)
+    core.handle("pose", k3, pose("uav3", 0, 9.0, -0.5, mono=3025 * MS - 3600 * S),
+                3025 * MS, 0)
+    out = own(core, 13, 3030 * MS, 4.5, 1.0)
+    assert out.cmd.mode == "track" and out.cmd.nbr_seq["uav3"] == 0
+    assert core.invalid[k3] == 2
 
 
 def test_a_stale_out_neighbour_is_explained_in_the_log(scenario, caplog):
