@@ -213,6 +213,12 @@ def reliable_for_key(key: str) -> bool:
     return kind in RELIABLE_KINDS
 
 
+#: how a session retries a connect endpoint it lost (a restarted router), unless a
+#: ``--zenoh-config`` file says otherwise: every 0.25 s at first, at most every 1 s
+CONNECT_RETRY: Final[dict[str, float]] = {
+    "period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
+
+
 def _config(opts: BusOptions) -> zenoh.Config:
     try:
         config = (zenoh.Config.from_file(str(opts.config_file)) if opts.config_file is not None
@@ -228,6 +234,10 @@ def _config(opts: BusOptions) -> zenoh.Config:
         settings.append(("listen/endpoints", json.dumps(list(opts.listen))))
     if opts.connect:
         settings.append(("connect/endpoints", json.dumps(list(opts.connect))))
+        if opts.config_file is None:
+            # zenoh retries a lost endpoint after 1, 2, 4, 4... s: a restarted router was
+            # re-joined up to 4 s after it was back (CI once: 0 of 11 sessions in 5 s)
+            settings.append(("connect/retry", json.dumps(CONNECT_RETRY)))
     for key, value in (*settings, *opts.overrides):
         try:
             config.insert_json5(key, value)

@@ -48,6 +48,10 @@ our clock, short by the smallest delay seen. So an age counted from it is a samp
 delay beyond the fastest one of the window, at any rate; it is never negative for the
 sample just added (the caller clamps other stamps to their arrival).
 
+Known rate. A sender whose clock rate is known (another agent's epoch clock: 1) is not
+fitted: under a load, backlogs that grew and drained made fits of an agents' poses read
+0.78-2.1 (the overload test, 16 UAVs, one core), and ages seconds wrong either way.
+
 Sanity. A sender's clock that goes back by more than ``jump_ns`` (1 s: a reboot, a
 stepped clock), our clock going back as much, or, once a rate is fitted, a sample more
 than ``jump_ns`` below the line (a clock stepped forward), starts the estimate afresh
@@ -175,6 +179,8 @@ class OffsetEstimator:
     jump_ns: int = 1_000_000_000
     straight_ns: int = 30_000_000
     name: str = "sender"
+    #: the sender's rate when it is known (an agent's epoch clock: 1.0): never fitted
+    known_rate: float | None = None
     rate: float = field(default=1.0, init=False)
     fitted: bool = field(default=False, init=False)
     restarts: int = field(default=0, init=False)
@@ -207,6 +213,11 @@ class OffsetEstimator:
                              f"{self.rate_max!r}")
         self.bucket_ns = max(1, self.window_ns // self.buckets)
         self._fit_span_ns = self.bucket_ns // FIT_SPAN_FRACTION
+        if self.known_rate is not None:
+            if not (self.rate_min <= self.known_rate <= self.rate_max):
+                raise ClockError(f"known_rate must be within {self.rate_min}..{self.rate_max}, "
+                                 f"got {self.known_rate!r}")
+            self.rate, self._slope, self.fitted = self.known_rate, 1.0 / self.known_rate, True
 
     # ------------------------------------------------------------------ samples
 
@@ -278,7 +289,8 @@ class OffsetEstimator:
     def _clear(self) -> None:
         self._buckets.clear()
         self._next_fit_ns = 0
-        self.fitted = False  # the rate stays, as the prior for the fresh start
+        # the rate stays, as the prior for the fresh start (a known one stays known)
+        self.fitted = self.known_rate is not None
 
     def _width_ns(self, age_ns: int) -> int:
         return min(self.bucket_ns, max(self.bucket_ns // FIRST_BUCKET_FRACTION, age_ns // 4, 1))
@@ -303,6 +315,8 @@ class OffsetEstimator:
     def _fit_rate(self, now_ns: int) -> None:
         """The rate from the closed buckets' points when they allow one (enough of them,
         spanning enough, straight); refused with a warning when out of bounds."""
+        if self.known_rate is not None:
+            return
         closed = [(p[1], p[2]) for p in list(self._buckets)[:-1]]
         if len(closed) < MIN_FIT_POINTS or closed[-1][1] - closed[0][1] < self._fit_span_ns:
             return
@@ -365,14 +379,18 @@ class SenderClocks:
     def __post_init__(self) -> None:
         self._new("check")  # the same checks, early
 
-    def _new(self, sender: str) -> OffsetEstimator:
-        return OffsetEstimator(self.window_ns, self.buckets, self.rate_window_ns, name=sender)
+    def _new(self, sender: str, known_rate: float | None = None) -> OffsetEstimator:
+        return OffsetEstimator(self.window_ns, self.buckets, self.rate_window_ns, name=sender,
+                               known_rate=known_rate)
 
-    def observe(self, sender: str, t_send_ns: int, t_recv_ns: int) -> int:
-        """Add one message of ``sender``; return its send time on our clock (ns)."""
+    def observe(self, sender: str, t_send_ns: int, t_recv_ns: int, *,
+                known_rate: float | None = None) -> int:
+        """Add one message of ``sender``; return its send time on our clock (ns).
+        ``known_rate``: the sender's clock rate when it is known, taken at its first
+        message (an agent's epoch clock: 1.0); None: fitted."""
         est = self._est.get(sender)
         if est is None:
-            est = self._est[sender] = self._new(sender)
+            est = self._est[sender] = self._new(sender, known_rate)
         return est.add(t_send_ns, t_recv_ns)
 
     def offset_ns(self, sender: str) -> int | None:
@@ -387,12 +405,14 @@ class SenderClocks:
         return None if est is None else est.rate
 
     def describe(self, sender: str) -> str:
-        """The sender's mapping in words, for a log line: rate, fitted or prior, offset,
+        """The sender's mapping in words, for a log line: rate (known, fitted or prior), offset,
         restarts and refused fits."""
         est = self._est.get(sender)
         if est is None:
             return "no message yet"
         offset = est.offset_ns
-        return (f"clock rate {est.rate:.4g} {'fitted' if est.fitted else 'prior'}, offset "
+        how = ("known" if est.known_rate is not None else "fitted" if est.fitted
+               else "prior")
+        return (f"clock rate {est.rate:.4g} {how}, offset "
                 f"{0.0 if offset is None else offset / 1e9:.3f} s, {est.restarts} restarts, "
                 f"{est.refused} refused fits")

@@ -33,7 +33,9 @@ Rules the core implements (documented here once; tests in tests/unit/test_daemon
   of handling vs send time: a windowed minimum with the rate of the sender's clock
   fitted, robust to one-way delay, blind to any constant offset between the clocks and
   to a sender clock at another rate, as the vehicles' at ``swarm up --speed 0.5``,
-  never later than the handling). So a sample that waited in a
+  never later than the handling; the poses and cmds of other agents, stamped on their
+  epoch clocks, at rate 1, not fitted: under a load, fits read 0.78-2.1 from backlogs
+  and made their ages seconds wrong). So a sample that waited in a
   socket, in zenoh's queue or behind a starved thread is as old as it is, not as old
   as its callback. ``mono_ns`` of an event is when it is handled.
 - **Staleness**: a neighbour pose is stale when, at the handling of the own sample
@@ -132,6 +134,9 @@ __all__ = [
 ]
 
 log = logging.getLogger("swarm.agent")
+#: the rate of another agent's clock against ours: its poses and cmds are stamped on its
+#: epoch clock, at any --speed, so their rate is known, not fitted (swarm.clock)
+AGENT_CLOCK_RATE = 1.0
 #: a stale out-neighbour is explained in the log at most this often, ns
 STALE_LOG_NS = 10_000_000_000
 #: a neighbour message stamped at most this much before the kept one, with no newer
@@ -388,7 +393,7 @@ class AgentCore:
             # would look like a clock step); dropped, like a reordered own sample
             self.count_invalid(key)
             return
-        sent_ns = self._clocks.observe(key, t_ns, mono_ns)
+        sent_ns = self._clocks.observe(key, t_ns, mono_ns, known_rate=AGENT_CLOCK_RATE)
         self._nbrs[sender] = _Nbr((x, y), (vx, vy), seq, sent_ns, mono_ns, t_ns)
 
     def on_watcher_cmd(self, key: str, msg: VelocityCmd, mono_ns: int) -> None:
@@ -401,8 +406,8 @@ class AgentCore:
         if _straggler(self._watch.get(sender), seq, t_ns):
             self.count_invalid(key)  # the newer mode stays (see on_pose)
             return
-        self._watch[sender] = _Watcher(str(msg.mode), self._clocks.observe(key, t_ns, mono_ns),
-                                       seq, t_ns)
+        sent_ns = self._clocks.observe(key, t_ns, mono_ns, known_rate=AGENT_CLOCK_RATE)
+        self._watch[sender] = _Watcher(str(msg.mode), sent_ns, seq, t_ns)
 
     def _watcher_problems(self, mono_ns: int) -> list[str]:
         out = []

@@ -314,6 +314,37 @@ def test_config_file_and_overrides_applied(zenoh_endpoint: str, tmp_path: Path) 
         assert inbox.get(timeout=WAIT_S) == (key, _pose())
 
 
+def test_a_lost_connect_endpoint_is_retried_within_a_second(zenoh_endpoint: str) -> None:
+    """The session on the far side of a ``--connect`` (a router) goes and, 3.3 s later,
+    comes back on the same endpoint: the connecting session is back within 2 s of that.
+    zenoh's own retry (after 1, 2, 4, 4... s) would try next at about 7 s, 3.7 s after;
+    a restarted router was so re-joined too late in CI once (0 of 11 sessions in 5 s)."""
+    from swarm.bus import CONNECT_RETRY
+
+    assert CONNECT_RETRY["period_max_ms"] <= 1000
+    key = keys.agent_key(SWARM, "uav1", "pose")
+    with Bus.open(BusOptions(connect=(zenoh_endpoint,))) as b:
+        pub = b.publisher(key)
+        with Bus.open(BusOptions(listen=(zenoh_endpoint,))) as a:
+            inbox, callback = _collector()
+            a.subscribe(key, Pose, callback)
+            _sync(b, a)
+        time.sleep(3.3)
+        with Bus.open(BusOptions(listen=(zenoh_endpoint,))) as a:
+            t_back = time.monotonic()
+            inbox, callback = _collector()
+            a.subscribe(key, Pose, callback)
+            seq, got = 0, None
+            while got is None and time.monotonic() - t_back < 2.0:
+                seq += 1
+                pub.put(_pose(seq))
+                with contextlib.suppress(queue.Empty):
+                    got = inbox.get(timeout=0.05)
+            assert got is not None, "no sample 2 s after the far side came back"
+            back_s = time.monotonic() - t_back
+    print(f"\nre-joined {back_s:.2f} s after the far side came back")
+
+
 def test_shared_arguments_round_trip() -> None:
     parser = argparse.ArgumentParser()
     add_bus_arguments(parser)

@@ -267,3 +267,22 @@ def test_envelope_line_reads_the_slope_of_the_fastest_samples():
     # a backlog in the last tenth leaves the slope alone
     tail = [(x, x + (400 * MS if x > 9 * S else 0)) for x in range(0, 10 * S, 100 * MS)]
     assert envelope_line(tail)[0] == 1.0
+
+
+def test_a_known_rate_is_never_fitted_and_survives_a_restart():
+    # a sender at rate 1 whose samples reach us 10 % slower than sent (a backlog that
+    # keeps growing, 20 s): fitted, that reads as a 0.91 clock and the ages as 0; known,
+    # the age is the wait beyond the fastest sample of the offset's 10 s window: 1 s
+    fitted, known = OffsetEstimator(name="f"), OffsetEstimator(name="k", known_rate=1.0)
+    assert known.fitted and known.rate == 1.0
+    for k in range(1000):
+        sent = 10 * S + k * 20 * MS
+        recv = 10 * S + round(k * 20 * MS * 1.1)
+        age_f, age_k = recv - fitted.add(sent, recv), recv - known.add(sent, recv)
+    assert fitted.rate == pytest.approx(1 / 1.1, rel=1e-3) and age_f < 10 * MS
+    assert known.rate == 1.0 and age_k == pytest.approx(1.0 * S, rel=0.05)
+    known.add(sent - 5 * S, recv + 1)  # a clock step back: a fresh start, the rate known
+    assert known.restarts == 1 and known.rate == 1.0 and known.fitted
+    assert SenderClocks().describe("nobody") == "no message yet"
+    with pytest.raises(ClockError, match="known_rate must be within"):
+        OffsetEstimator(known_rate=0.0)

@@ -894,5 +894,26 @@ def test_a_stale_out_neighbour_is_explained_in_the_log(scenario, caplog):
     lines = [r.getMessage() for r in caplog.records if "stale" in r.getMessage()]
     assert len(lines) == 1, lines  # once a stretch, not once a step
     assert lines[0].startswith("uav2: neighbour uav3 stale: last pose seq 10 sent 0.600 s "
-                               "ago, handled 0.600 s ago (clock rate 1 prior, offset ")
+                               "ago, handled 0.600 s ago (clock rate 1 known, offset ")
     assert lines[0].endswith(" s, 0 restarts, 0 refused fits)")
+
+
+def test_a_neighbour_falling_behind_steadily_goes_stale_its_clock_rate_is_known(scenario):
+    # uav3's poses reach uav2 10 % slower than they are sent (a receiver falling behind
+    # for 8 s). A fitted clock rate takes that for a slower clock (0.91) and the ages for
+    # fresh; another agent's clock runs at rate 1 (its epoch clock), so the age grows
+    # with the wait: 0.5 s behind after 5 s, stale
+    core = _tracking_uav2(scenario)
+    k3 = key("uav3", "pose")
+    modes = []
+    for k in range(5, 5 + 400):
+        sent = k * 20 * MS
+        handled = 100 * MS + round((sent - 100 * MS) * 1.1)
+        core.handle("pose", k3, pose("uav3", k, 9.0, -0.5, mono=sent), handled, 0)
+        for a in ("uav1", "uav4"):
+            nbr(core, a, k, handled, next(x.start_pos_m for x in scenario.agents if x.id == a))
+        out = own(core, k, handled + 1, 4.5, 1.0)
+        modes.append((out.cmd.mode, out.cmd.reason))
+    assert core._clocks.rate(k3) == 1.0
+    assert modes[100] == ("track", "")  # 2 s in: 0.2 s behind
+    assert modes[-1][0] == "hold" and modes[-1][1].startswith("neighbour uav3 stale (0.8")
