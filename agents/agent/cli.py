@@ -63,6 +63,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="own samples handled more than S after they were sent, for S on end, hold "
              "the agent (default: the scenario's safety.own_wait_s)",
     )
+    p.add_argument(
+        "--own-clock-rate",
+        type=float,
+        default=None,
+        metavar="X",
+        help="the own samples' clock runs X s per s of this host's (simulated vehicles at "
+             "swarm up --speed X: X); default: fitted from the samples",
+    )
     p.add_argument("--status-hz", type=float, default=5.0, help="status rate (default 5 Hz)")
     p.add_argument("--state-dir", type=Path, default=None, metavar="DIR",
                    help="where the crash-resume file lives, so that a restarted leader keeps "
@@ -99,6 +107,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     others flying (its death is logged and the exit code says so at the stop). Exit
     codes: 0 clean stop, 1 bus failure or a dead worker, 2 bad arguments or scenario.
     """
+    from agents.agent.core import check_clock_rate
     from agents.agent.resume import default_state_dir
     from swarm import bus as busmod
     from swarm.config import ConfigError, load_scenario
@@ -113,6 +122,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             scenario.agent_index(agent_id)
         if args.stale is not None and not (math.isfinite(args.stale) and args.stale > 0):
             raise ValueError(f"--stale must be a number of seconds > 0, got {args.stale}")
+        check_clock_rate("--own-clock-rate", args.own_clock_rate)
         if not (math.isfinite(args.status_hz) and args.status_hz > 0):
             raise ValueError(f"--status-hz must be > 0, got {args.status_hz}")
         opts = busmod.options_from_args(args)
@@ -127,7 +137,7 @@ def main(argv: Sequence[str] | None = None) -> int:
               "(the velocity comes with the autopilot's position)", file=sys.stderr)
         return 2
     kwargs = {"position_source": args.position_source, "stale_s": args.stale,
-              "own_wait_s": args.own_wait,
+              "own_wait_s": args.own_wait, "own_clock_rate": args.own_clock_rate,
               "velocity_source": args.velocity_source,
               "status_hz": args.status_hz, "state_dir": state_dir}
     with stop_on_signals() as stop:

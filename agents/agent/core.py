@@ -35,7 +35,8 @@ Rules the core implements (documented here once; tests in tests/unit/test_daemon
   to a sender clock at another rate, as the vehicles' at ``swarm up --speed 0.5``,
   never later than the handling; the poses and cmds of other agents, stamped on their
   epoch clocks, at rate 1, not fitted: under a load, fits read 0.78-2.1 from backlogs
-  and made their ages seconds wrong). So a sample that waited in a
+  and made their ages seconds wrong; the own samples at ``own_clock_rate`` when the
+  launch knows it, as ``swarm up`` does for its simulated vehicles). So a sample that waited in a
   socket, in zenoh's queue or behind a starved thread is as old as it is, not as old
   as its callback. ``mono_ns`` of an event is when it is handled.
 - **Staleness**: a neighbour pose is stale when, at the handling of the own sample
@@ -131,12 +132,24 @@ __all__ = [
     "AgentCore",
     "CoreConfig",
     "StepOutput",
+    "check_clock_rate",
 ]
 
 log = logging.getLogger("swarm.agent")
 #: the rate of another agent's clock against ours: its poses and cmds are stamped on its
 #: epoch clock, at any --speed, so their rate is known, not fitted (swarm.clock)
 AGENT_CLOCK_RATE = 1.0
+#: the bounds of a known own-sample clock rate (swarm.clock.OffsetEstimator's)
+OWN_CLOCK_RATE_MIN, OWN_CLOCK_RATE_MAX = 0.01, 100.0
+
+
+def check_clock_rate(name: str, rate: float | None) -> None:
+    """ValueError naming ``name`` unless ``rate`` is None (fitted) or a known clock rate
+    (sender clock s per s of ours) within the estimator's bounds."""
+    if rate is not None and not (
+            math.isfinite(rate) and OWN_CLOCK_RATE_MIN <= rate <= OWN_CLOCK_RATE_MAX):
+        raise ValueError(f"{name} must be a clock rate within {OWN_CLOCK_RATE_MIN:g}.."
+                         f"{OWN_CLOCK_RATE_MAX:g} (s of the sender's clock per s), got {rate!r}")
 #: a stale out-neighbour is explained in the log at most this often, ns
 STALE_LOG_NS = 10_000_000_000
 #: a neighbour message stamped at most this much before the kept one, with no newer
@@ -185,6 +198,10 @@ class CoreConfig:
     stale_s: float = 0.5
     #: an own sample handled more than this after it was sent holds (<= stale_s)
     own_wait_s: float = 0.15
+    #: the rate of the own samples' clock against this host's, when it is known (the
+    #: simulated vehicles' at ``swarm up --speed X``: X); None: fitted (a real tag's or
+    #: autopilot's clock, whose drift nobody told us)
+    own_clock_rate: float | None = None
     position_source: str = "uwb"  # "uwb" | "mavlink"
     # the look-ahead's own velocity: "filter" (from the positions) | "autopilot" (the
     # state's local_vel_mps, with position_source "mavlink"; README "Flying PX4 SITL")
@@ -210,6 +227,7 @@ class CoreConfig:
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
         if len(self.sectors) != len(self.out_targets):
             raise ValueError("sectors must give one sector index per out-target")
+        check_clock_rate("own_clock_rate", self.own_clock_rate)
 
     @cached_property
     def subscribed_ids(self) -> tuple[str, ...]:
@@ -471,7 +489,8 @@ class AgentCore:
         if self._last_t_ns is not None and t_ns <= self._last_t_ns:
             self.count_invalid(key)  # replayed or reordered: the filter needs time to advance
             return None
-        sent_ns = self._clocks.observe(key, int(t_ns), mono_ns)
+        sent_ns = self._clocks.observe(key, int(t_ns), mono_ns,
+                                       known_rate=self.config.own_clock_rate)
         nbr_m, nbr_v, nbr_seq, problems = self._fresh_neighbours(mono_ns)
         own_age_ns = mono_ns - sent_ns
         if self._own_waited(own_age_ns, sent_ns):

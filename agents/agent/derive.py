@@ -35,11 +35,12 @@ def core_config(
     position_source: str = "uwb",
     stale_s: float | None = None,
     own_wait_s: float | None = None,
+    own_clock_rate: float | None = None,
     status_hz: float = 5.0,
     velocity_source: str = "filter",
 ) -> CoreConfig:
     """The :class:`CoreConfig` of ``agent_id`` in ``scenario`` (stale_s, own_wait_s
-    None: the scenario's), from its :func:`swarm.plan.plan_for`."""
+    None: the scenario's; own_clock_rate None: fitted), from its :func:`swarm.plan.plan_for`."""
     p = plan.plan_for(scenario, agent_id)
     return CoreConfig(
         agent_id=p.agent_id,
@@ -52,6 +53,7 @@ def core_config(
         yaw_tolerance_rad=p.yaw_tolerance_rad,
         stale_s=p.stale_s if stale_s is None else stale_s,
         own_wait_s=p.own_wait_s if own_wait_s is None else own_wait_s,
+        own_clock_rate=own_clock_rate,
         position_source=position_source,
         velocity_source=velocity_source,
         status_hz=status_hz,

@@ -145,6 +145,7 @@ class AgentRuntime:
         position_source: str = "uwb",
         stale_s: float | None = None,
         own_wait_s: float | None = None,
+        own_clock_rate: float | None = None,
         status_hz: float = 5.0,
         state_dir: Path | None = None,
         velocity_source: str = "filter",
@@ -159,6 +160,7 @@ class AgentRuntime:
                              f"{'both' if bus is not None else 'neither'}")
         cfg = core_config(scenario, agent_id, position_source=position_source,
                           stale_s=stale_s, own_wait_s=own_wait_s, status_hz=status_hz,
+                          own_clock_rate=own_clock_rate,
                           velocity_source=velocity_source)
         self.config = cfg
         self.agent_id = agent_id

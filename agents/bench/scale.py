@@ -255,20 +255,26 @@ def run_one(n: int, duration_s: float, out_root: Path, up_args: Sequence[str] = 
     return result
 
 
-def loss_totals(loss: dict[str, dict[str, int]]) -> tuple[int, int]:
-    """(lost on the must-not-lose keys, lost on the latest-wins ones) of a report's
-    ``loss`` table (key -> {"lost": n, ...}): uwb, pose, cmd and ctl must not lose a
-    sample (:data:`swarm.bus.RELIABLE_KINDS`); state and status may drop under congestion."""
+def split_loss(loss: dict[str, dict[str, int]]) -> tuple[dict[str, int], dict[str, int]]:
+    """The keys of a report's ``loss`` table (key -> {"lost": n, ...}) that lost samples,
+    as (must-not-lose key -> n, latest-wins key -> n): uwb, pose, cmd and ctl must not lose
+    a sample (:data:`swarm.bus.RELIABLE_KINDS`); state and status may drop under congestion."""
     from swarm.bus import reliable_for_key
 
-    must = latest = 0
+    must: dict[str, int] = {}
+    latest: dict[str, int] = {}
     for key, row in loss.items():
         n = int(row.get("lost", 0))
-        if reliable_for_key(key):
-            must += n
-        else:
-            latest += n
+        if n:
+            (must if reliable_for_key(key) else latest)[key] = n
     return must, latest
+
+
+def loss_totals(loss: dict[str, dict[str, int]]) -> tuple[int, int]:
+    """(lost on the must-not-lose keys, lost on the latest-wins ones): :func:`split_loss`
+    summed."""
+    must, latest = split_loss(loss)
+    return sum(must.values()), sum(latest.values())
 
 
 def _line(r: dict[str, Any]) -> str:

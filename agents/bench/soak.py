@@ -8,7 +8,8 @@ from the launcher's ``sent start`` to its ``sent land``, samples the resident se
 prints, per process, RSS at the end of the warm-up (the baseline: imports done, caches and
 zenoh buffers filled), at the end, the largest, and the growth from the baseline; then the
 flight's verdict from the report: links held, smallest margin, messages lost on the keys
-that must lose none (everything but the latest-wins ``status``), hold/stale events.
+that must lose none (uwb, pose, cmd, ctl; the latest-wins ``state`` and ``status`` are
+counted apart, as in ``swarm bench scale``), hold/stale events.
 
 It passes (exit code 0) when every process grew by at most ``--max-growth`` (10 %), nothing
 was lost and every link held. A benchmark run by hand (30 minutes of scenario time is
@@ -25,7 +26,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from agents.bench.scale import _children, _role, run_up
+from agents.bench.scale import _children, _role, run_up, split_loss
 
 MAX_GROWTH = 0.10
 
@@ -124,8 +125,7 @@ def run_soak(scenario: str, duration_s: float, speed: float, out_dir: Path, *,
     result["links_held"] = last.get("links_held")
     result["min_margin_m"] = last.get("min_margin_m")
     result["events"] = verdict.get("events")
-    result["lost"] = {k: v.get("lost", 0) for k, v in loss.items()
-                      if not k.endswith("/status") and v.get("lost", 0)}
+    result["lost"], result["lost_latest_wins"] = split_loss(loss)
     result["received"] = sum(v.get("received", 0) for v in loss.values())
     worst = max((r["growth"] for r in result["rss"].values()), default=0.0)
     result["max_growth"] = worst
@@ -147,7 +147,8 @@ def _table(r: dict[str, Any]) -> str:
     else:
         lines.append(f"links held {r['links_held']}, min margin {r['min_margin_m']} m, "
                      f"lost {sum(r['lost'].values())} of {r['received']} received "
-                     f"{r['lost'] or ''}, events {r['events']}")
+                     f"{r['lost'] or ''} (latest-wins state/status: "
+                     f"{sum(r.get('lost_latest_wins', {}).values())}), events {r['events']}")
     lines.append(f"largest RSS growth {100 * r.get('max_growth', 0):+.1f}% "
                  f"(limit +{100 * MAX_GROWTH:.0f}%): {'PASS' if r['pass'] else 'FAIL'}")
     return "\n".join(lines)

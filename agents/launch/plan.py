@@ -359,6 +359,9 @@ class Planner:
         safety = self.scenario.safety
         agent_speed = (["--stale", repr(safety.stale_s / x), "--own-wait",
                         repr(safety.own_wait_s / x)] if x != 1.0 else [])
+        rate = self.own_clock_rate()
+        if rate is not None:
+            agent_speed += ["--own-clock-rate", repr(rate)]
         if self.cfg.pack > 1:
             return self._agent_hosts(endpoint, agent_speed)
         return [self._proc(
@@ -370,6 +373,15 @@ class Planner:
                        *self.bus_args(endpoint, agent)),
             token=keys.alive_key(self.scenario.swarm, agent), ready=ready_word)
             for agent in self.ids]
+
+    def own_clock_rate(self) -> float | None:
+        """The rate of the agents' own-sample clocks against the wall clock, when this
+        launch knows it: the simulated vehicles' uwb stamps run at ``--speed``; the
+        bridges stamp the autopilot's positions on the host's clock (rate 1). SITL's
+        tags run on the simulator's clock, which can lag under load: fitted (None)."""
+        if self.position_source == "mavlink":
+            return 1.0
+        return None if self.sitl or self.external else self.cfg.speed
 
     def _velocity_args(self) -> list[str]:
         """``--velocity-source`` when it is not the agents' default (the filter's)."""

@@ -21,6 +21,7 @@ import numpy as np
 
 from swarm import fov
 from swarm.control.kernel import (
+    clip_speed,
     collision_xy,
     edge_terms_xy,
     margins_xy,
@@ -341,9 +342,7 @@ class AgentController:
                 # hold of a step or two (a late sample) barely slows the vehicle, and
                 # ramping up from zero at a_max after it left a follower ~0.5 m behind
                 # each time (a speed-4 soak: 285 short holds, every link broke).
-                sp = math.hypot(vx, vy)
-                f = 1.0 if sp <= self.params.v_max_mps else self.params.v_max_mps / sp
-                self._ux, self._uy = vx * f, vy * f
+                self._ux, self._uy, _ = clip_speed(vx, vy, self.params.v_max_mps)
             ox, oy, saturated = saturate_xy(ux, uy, self._ux, self._uy, dt_s, self.params)
         else:
             ox = oy = 0.0

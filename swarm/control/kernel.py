@@ -26,6 +26,7 @@ from swarm.control.params import MAX_LIMITER_DT_S, ControlParams, checked_array
 
 __all__ = [
     "agent_command",
+    "clip_speed",
     "collision_xy",
     "edge_terms_xy",
     "margins_xy",
@@ -134,21 +135,25 @@ def collision_xy(
     return ux, uy, clamped
 
 
+def clip_speed(ux: float, uy: float, v_max_mps: float) -> tuple[float, float, bool]:
+    """A planar velocity (m/s, any frame) clipped to speed v_max_mps: (ux, uy, limited).
+
+    A non-finite component gives zero (limited): a NaN must never reach a vehicle.
+    """
+    if not (math.isfinite(ux) and math.isfinite(uy)):
+        return 0.0, 0.0, True
+    nrm = math.sqrt(ux * ux + uy * uy)
+    if nrm > v_max_mps:
+        f = v_max_mps / nrm
+        return ux * f, uy * f, True
+    return ux, uy, False
+
+
 def saturate_xy(  # noqa: PLR0917 - the fast path
     ux: float, uy: float, upx: float, upy: float, dt_s: float, params: ControlParams
 ) -> tuple[float, float, bool]:
     """Plain-float :func:`swarm.control.law.saturate_flags` for one agent: (ux, uy, limited)."""
-    limited = False
-    if not (math.isfinite(ux) and math.isfinite(uy)):
-        ux = uy = 0.0
-        limited = True
-    nrm = math.sqrt(ux * ux + uy * uy)
-    vmax = params.v_max_mps
-    if nrm > vmax:
-        f = vmax / nrm
-        ux *= f
-        uy *= f
-        limited = True
+    ux, uy, limited = clip_speed(ux, uy, params.v_max_mps)
     step = params.a_max_mps2 * min(max(dt_s, 0.0), MAX_LIMITER_DT_S)
     dx = ux - upx
     dy = uy - upy

@@ -389,6 +389,7 @@ class Swarm:
         agent_speed = (["--stale", repr(self.stale_s), "--own-wait",
                         repr(self.sc.safety.own_wait_s / self.speed)]
                        if self.speed != 1.0 else [])
+        agent_speed += ["--own-clock-rate", repr(self.speed)]  # as swarm up: known
         failsafe = (self.failsafe_timeout_s if self.failsafe_timeout_s is not None
                     else 2.0 / self.speed)
         bridge_speed = ["--cmd-timeout", repr(self.cmd_timeout_s), "--failsafe-timeout",

@@ -917,3 +917,36 @@ def test_a_neighbour_falling_behind_steadily_goes_stale_its_clock_rate_is_known(
     assert core._clocks.rate(k3) == 1.0
     assert modes[100] == ("track", "")  # 2 s in: 0.2 s behind
     assert modes[-1][0] == "hold" and modes[-1][1].startswith("neighbour uav3 stale (0.8")
+
+
+@pytest.mark.parametrize("own_clock_rate", [4.0, None])
+def test_own_samples_at_a_known_clock_rate_count_a_growing_wait(scenario, own_clock_rate):
+    # the simulated vehicles at swarm up --speed 4 stamp uav2's uwb on their clock, 4 s
+    # per wall s, and uav2 handles them falling 10 % behind (a starved host) for 8 s. Told
+    # the rate, the agent sees the wait grow and holds; fitting it, the agent reads the
+    # lag as a slower clock (3.6 s per s) and keeps steering on old positions
+    core = make_core(scenario, "uav2", own_clock_rate=own_clock_rate)
+    core.boot(0)
+    core.handle("ctl", CTL, ctl("start"), 0, 0)
+    outs = []
+    for k in range(400):
+        sent = k * 20 * MS
+        handled = sent if sent <= 100 * MS else 100 * MS + round((sent - 100 * MS) * 1.1)
+        _deliver(core, scenario, k, 0, handled)
+        out = own(core, k, handled + 1, 4.5, 1.0, t_ns=T_OFFSET + 4 * sent)
+        outs.append((out.cmd.mode, out.cmd.reason))
+    own_key = key("uav2", "uwb")
+    assert outs[60] == ("track", "")  # 1.2 s in: 0.11 s behind
+    if own_clock_rate is None:
+        assert 3.3 < core._clocks.rate(own_key) < 3.9
+        assert outs[-1] == ("track", "")
+    else:
+        assert core._clocks.rate(own_key) == 4.0
+        assert outs[-1][0] == "hold" and outs[-1][1].startswith("own position 0.7")
+        assert outs[-1][1].endswith(" s old (waited)")
+
+
+def test_a_bad_own_clock_rate_is_refused_naming_it(scenario):
+    for bad in (0.0, -1.0, math.nan, 1e3):
+        with pytest.raises(ValueError, match="own_clock_rate must be a clock rate within"):
+            make_core(scenario, "uav2", own_clock_rate=bad)

@@ -36,6 +36,15 @@ def test_agent_host_with_an_unknown_id_exits_2(capsys: pytest.CaptureFixture[str
     assert "uav9" in capsys.readouterr().err
 
 
+def test_agent_with_a_bad_own_clock_rate_exits_2_naming_it(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    from agents.agent.cli import main
+
+    for bad in ("0", "nan", "-4", "1000"):
+        assert main(["--id", "uav1", "--scenario", "paper", "--own-clock-rate", bad]) == 2
+        assert "--own-clock-rate must be a clock rate within 0.01..100" in capsys.readouterr().err
+
+
 def test_bridge_one_link_per_id_in_order() -> None:
     assert _bridge_pairs("--id", "uav1", "--mavlink", "udpin:127.0.0.1:14550") == [
         ("uav1", "udpin:127.0.0.1:14550")]

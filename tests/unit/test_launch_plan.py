@@ -51,7 +51,7 @@ def _agent_procs(scenario: str, tmp_path, **cfg):
 
 def _agent_argv_tail(tmp_path, ids_flag: list[str]) -> list[str]:
     return ["agent", *ids_flag, "--scenario", "paper", "--position-source", "uwb",
-            "--state-dir", str(tmp_path / "run" / "state"),
+            "--own-clock-rate", "1.0", "--state-dir", str(tmp_path / "run" / "state"),
             "--connect", "tcp/127.0.0.1:7447", "--no-multicast"]
 
 
@@ -177,6 +177,26 @@ def test_px4_sih_agents_on_px4_positions_take_px4_velocity_others_the_filters(tm
                 assert argv[argv.index("--velocity-source") + 1] == want, (cfg, argv)
 
 
+def test_agents_are_told_their_own_clock_rate_where_the_launch_knows_it(tmp_path) -> None:
+    """Simulated vehicles stamp uwb on their clock, --speed s per wall s: the agents get
+    --own-clock-rate SPEED; a bridge stamps autopilot positions on the host clock: 1;
+    SITL's tags (the simulator's clock, which lags under load) are fitted: no flag. The
+    packed hosts get the same flags."""
+    sitl = {"autopilot": "arducopter-sitl", "sitl_binary": tmp_path / "arducopter"}
+    cases = [({}, "1.0"), ({"speed": 4.0}, "4.0"), ({"speed": 4.0, "pack": 2}, "4.0"),
+             ({"speed": 0.5, "position_source": "mavlink"}, "1.0"),
+             ({**sitl, "position_source": "mavlink"}, "1.0"),
+             ({**sitl, "position_source": "uwb"}, None)]
+    for cfg, want in cases:
+        _, argvs = _planner_agent_argvs(tmp_path, **cfg)
+        assert argvs, cfg
+        for argv in argvs:
+            if want is None:
+                assert "--own-clock-rate" not in argv, (cfg, argv)
+            else:
+                assert argv[argv.index("--own-clock-rate") + 1] == want, (cfg, argv)
+
+
 def test_start_gate_names_what_the_agent_says_about_a_link_without_margins() -> None:
     """A link with no margins (no fresh position in the agent's last step) is quoted with
     the agent's own idle reason: at 32 UAVs on 2 cores the gate said only "no margins for
@@ -222,7 +242,7 @@ def test_start_gate_names_what_the_agent_says_about_a_link_without_margins() -> 
 
 
 def test_scale_bench_counts_loss_on_the_must_not_lose_keys_only() -> None:
-    from agents.bench.scale import loss_totals
+    from agents.bench.scale import loss_totals, split_loss
 
     loss = {"swarm/s/uav1/cmd": {"lost": 2, "received": 9},
             "swarm/s/uav1/pose": {"lost": 0, "received": 9},
@@ -231,3 +251,5 @@ def test_scale_bench_counts_loss_on_the_must_not_lose_keys_only() -> None:
             "swarm/s/uav1/status": {"lost": 5, "received": 9}}
     assert loss_totals(loss) == (3, 12)
     assert loss_totals({}) == (0, 0)
+    assert split_loss(loss) == ({"swarm/s/uav1/cmd": 2, "swarm/s/uav2/uwb": 1},
+                                {"swarm/s/uav1/state": 7, "swarm/s/uav1/status": 5})
