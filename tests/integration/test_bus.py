@@ -413,13 +413,20 @@ def test_router_relays_between_clients_and_stops_on_sigint(zenoh_endpoint: str) 
 
 
 def test_router_reports_busy_port(zenoh_endpoint: str, capsys: pytest.CaptureFixture[str]) -> None:
-    with Bus.open(BusOptions(listen=(zenoh_endpoint,))):
-        assert router_main(["--listen", zenoh_endpoint]) == 1
+    # a known SIGINT handler first: a pytest started in the background by a shell without
+    # job control inherits SIGINT ignored (and failed here on SIG_IGN, not on the router)
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with Bus.open(BusOptions(listen=(zenoh_endpoint,))):
+            assert router_main(["--listen", zenoh_endpoint]) == 1
+        restored = signal.getsignal(signal.SIGINT)
+    finally:
+        signal.signal(signal.SIGINT, before)
     err = capsys.readouterr().err
     assert err.startswith("swarm router: cannot open zenoh session (router)")
     assert "Address already in use" in err
     assert threading.current_thread() is threading.main_thread()
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handlers restored
+    assert restored is signal.default_int_handler  # handlers restored
 
 
 def test_wait_settled_returns_once_gossip_has_connected_a_joiner_to_the_mesh(
