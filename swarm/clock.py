@@ -66,12 +66,14 @@ from __future__ import annotations
 
 import itertools
 import logging
+import math
 from collections import deque
 from dataclasses import dataclass, field
 
 from swarm.errors import SwarmError
 
-__all__ = ["ClockError", "OffsetEstimator", "SenderClocks", "envelope_line", "straight"]
+__all__ = ["RATE_MAX", "RATE_MIN", "ClockError", "OffsetEstimator", "SenderClocks",
+           "check_known_rate", "envelope_line", "straight"]
 
 log = logging.getLogger(__name__)
 
@@ -87,8 +89,20 @@ REFIT_BUCKETS = 5
 FIRST_BUCKET_FRACTION = 20
 
 
+#: the default bounds of a sender's clock rate (its s per our s), fitted or known
+RATE_MIN, RATE_MAX = 0.01, 100.0
+
+
 class ClockError(SwarmError, ValueError):
     """Bad estimator parameters or a sample with a non-integer time."""
+
+
+def check_known_rate(name: str, rate: float | None) -> None:
+    """ClockError (a ValueError) naming ``name`` unless ``rate`` is None (to be fitted) or
+    a known clock rate within the default bounds (:data:`RATE_MIN`..:data:`RATE_MAX`)."""
+    if rate is not None and not (math.isfinite(rate) and RATE_MIN <= rate <= RATE_MAX):
+        raise ClockError(f"{name} must be a clock rate within {RATE_MIN:g}..{RATE_MAX:g} "
+                         f"(s of the sender's clock per s), got {rate!r}")
 
 
 def _lower_hull(pts: list[tuple[int, int]]) -> list[tuple[int, int]]:
@@ -174,8 +188,8 @@ class OffsetEstimator:
     window_ns: int = 10_000_000_000
     buckets: int = 10
     rate_window_ns: int = 60_000_000_000
-    rate_min: float = 0.01
-    rate_max: float = 100.0
+    rate_min: float = RATE_MIN
+    rate_max: float = RATE_MAX
     jump_ns: int = 1_000_000_000
     straight_ns: int = 30_000_000
     name: str = "sender"

@@ -107,9 +107,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     others flying (its death is logged and the exit code says so at the stop). Exit
     codes: 0 clean stop, 1 bus failure or a dead worker, 2 bad arguments or scenario.
     """
-    from agents.agent.core import check_clock_rate
     from agents.agent.resume import default_state_dir
     from swarm import bus as busmod
+    from swarm.clock import check_known_rate
     from swarm.config import ConfigError, load_scenario
     from swarm.process import setup_logging, stop_on_signals
 
@@ -122,7 +122,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             scenario.agent_index(agent_id)
         if args.stale is not None and not (math.isfinite(args.stale) and args.stale > 0):
             raise ValueError(f"--stale must be a number of seconds > 0, got {args.stale}")
-        check_clock_rate("--own-clock-rate", args.own_clock_rate)
+        check_known_rate("--own-clock-rate", args.own_clock_rate)
         if not (math.isfinite(args.status_hz) and args.status_hz > 0):
             raise ValueError(f"--status-hz must be > 0, got {args.status_hz}")
         opts = busmod.options_from_args(args)

@@ -119,7 +119,7 @@ from functools import cached_property
 from typing import Any
 
 from swarm import keys
-from swarm.clock import SenderClocks
+from swarm.clock import SenderClocks, check_known_rate
 from swarm.messages import AgentStatus, Control, LinkStatus, Pose, Uwb, VehicleState, VelocityCmd
 
 __all__ = [
@@ -132,24 +132,12 @@ __all__ = [
     "AgentCore",
     "CoreConfig",
     "StepOutput",
-    "check_clock_rate",
 ]
 
 log = logging.getLogger("swarm.agent")
 #: the rate of another agent's clock against ours: its poses and cmds are stamped on its
 #: epoch clock, at any --speed, so their rate is known, not fitted (swarm.clock)
 AGENT_CLOCK_RATE = 1.0
-#: the bounds of a known own-sample clock rate (swarm.clock.OffsetEstimator's)
-OWN_CLOCK_RATE_MIN, OWN_CLOCK_RATE_MAX = 0.01, 100.0
-
-
-def check_clock_rate(name: str, rate: float | None) -> None:
-    """ValueError naming ``name`` unless ``rate`` is None (fitted) or a known clock rate
-    (sender clock s per s of ours) within the estimator's bounds."""
-    if rate is not None and not (
-            math.isfinite(rate) and OWN_CLOCK_RATE_MIN <= rate <= OWN_CLOCK_RATE_MAX):
-        raise ValueError(f"{name} must be a clock rate within {OWN_CLOCK_RATE_MIN:g}.."
-                         f"{OWN_CLOCK_RATE_MAX:g} (s of the sender's clock per s), got {rate!r}")
 #: a stale out-neighbour is explained in the log at most this often, ns
 STALE_LOG_NS = 10_000_000_000
 #: a neighbour message stamped at most this much before the kept one, with no newer
@@ -227,7 +215,7 @@ class CoreConfig:
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
         if len(self.sectors) != len(self.out_targets):
             raise ValueError("sectors must give one sector index per out-target")
-        check_clock_rate("own_clock_rate", self.own_clock_rate)
+        check_known_rate("own_clock_rate", self.own_clock_rate)
 
     @cached_property
     def subscribed_ids(self) -> tuple[str, ...]:
