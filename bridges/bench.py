@@ -25,6 +25,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from swarm.process import cpu_seconds
+
 __all__ = ["main", "run_case"]
 
 
@@ -32,11 +34,6 @@ def _free_port(kind: int) -> int:
     with socket.socket(socket.AF_INET, kind) as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
-
-
-def _cpu_s(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def _scenario(n: int, path: Path) -> None:
@@ -97,12 +94,12 @@ def run_case(n: int, *, rate_hz: float = 50.0, window_s: float = 5.0) -> dict[st
                     procs.append(b)
                     bridges.append(b)
                 time.sleep(3.0)  # start-up: discovery and telemetry requests (not measured)
-                cpu0 = [_cpu_s(b.pid) for b in bridges]
+                cpu0 = [cpu_seconds(b.pid) for b in bridges]
                 t0 = time.monotonic()
                 t0_ns = time.monotonic_ns()
                 time.sleep(window_s)  # the measurement window itself
                 wall = time.monotonic() - t0
-                cpu1 = [_cpu_s(b.pid) for b in bridges]
+                cpu1 = [cpu_seconds(b.pid) for b in bridges]
                 t1_ns = time.monotonic_ns()
             finally:
                 for p in reversed(procs):

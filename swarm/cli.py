@@ -37,6 +37,7 @@ _GROUPS: dict[str, dict[str, tuple[str, str, str]]] = {
         "uwb": ("bridges.uwb", "main", "publish a Pozyx UWB tag's position"),
     },
     "bench": {
+        "bus": ("agents.bench.bus", "main", "zenoh CPU per sample by burst, express, subscription"),
         "core": ("swarm.bench", "main", "control-step and batch-simulator speed"),
         "latency": ("agents.bench.latency", "main", "zenoh floor and uwb->cmd pipeline latency"),
         "mavlink": ("bridges.bench", "main", "bridge CPU use and setpoint jitter"),

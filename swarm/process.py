@@ -9,6 +9,8 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
+import math
+import os
 import signal
 import sys
 import threading
@@ -16,8 +18,8 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 __all__ = [
-    "add_log_options", "catch_stop_signals", "setup_logging", "stop_event_on_signals",
-    "stop_on_signals",
+    "add_log_options", "catch_stop_signals", "cpu_seconds", "setup_logging",
+    "stop_event_on_signals", "stop_on_signals",
 ]
 
 _LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
@@ -86,3 +88,15 @@ def stop_event_on_signals() -> threading.Event:
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, lambda *_: event.set())
     return event
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds used so far by process ``pid`` (Linux ``/proc/<pid>/stat``,
+    utime + stime; children not included); NaN if it is gone or unreadable. For the
+    benchmarks' CPU figures."""
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return math.nan

@@ -43,11 +43,13 @@ import time
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
+from swarm.process import cpu_seconds
+
 if TYPE_CHECKING:
     from swarm.bus import Bus
     from swarm.config import Scenario
 
-__all__ = ["main", "percentiles"]
+__all__ = ["ChildProc", "free_tcp_port", "main", "percentiles"]
 
 _PING = "bench/latency/ping"
 _PONG = "bench/latency/pong"
@@ -73,20 +75,11 @@ def percentiles(values_ms: Sequence[float]) -> dict[str, float]:
     }
 
 
-def _free_port() -> int:
+def free_tcp_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
-
-
-def _cpu_s(pid: int) -> float:
-    """User + system CPU seconds used so far by ``pid`` (NaN if unreadable)."""
-    try:
-        with open(f"/proc/{pid}/stat", encoding="ascii") as f:
-            fields = f.read().rsplit(")", 1)[1].split()
-        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-    except (OSError, IndexError, ValueError):
-        return math.nan
 
 
 def _rss_mb(pid: int) -> tuple[float, float]:
@@ -104,7 +97,7 @@ def _rss_mb(pid: int) -> tuple[float, float]:
     return rss, hwm
 
 
-class _Proc:
+class ChildProc:
     """A child process in its own process group, stopped with SIGTERM then SIGKILL."""
 
     def __init__(self, argv: list[str]) -> None:
@@ -119,13 +112,27 @@ class _Proc:
             start_new_session=True,
         )
         self._ready = threading.Event()
+        self._eof = threading.Event()
+        self.lines: list[str] = []  # its stdout, every line
         threading.Thread(target=self._read, name=f"bench-stdout-{self.p.pid}", daemon=True).start()
 
     def _read(self) -> None:
         assert self.p.stdout is not None
         for line in self.p.stdout:
+            self.lines.append(line)
             if line.startswith("ready"):
                 self._ready.set()
+        self._eof.set()
+
+    def output(self, timeout_s: float) -> list[str]:
+        """Its stdout lines once it has exited by itself (RuntimeError after ``timeout_s``)."""
+        try:
+            self.p.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            raise RuntimeError(f"{' '.join(self.argv[2:6])}: still running after "
+                               f"{timeout_s} s") from None
+        self._eof.wait(timeout_s)
+        return list(self.lines)
 
     def wait_ready(self, timeout_s: float) -> None:
         if not self._ready.wait(timeout_s):
@@ -200,7 +207,7 @@ class _RawFloor:
         self.rtts: list[float] = []
         self.sent = 0
         self.received = 0
-        self.echo = _Proc([sys.executable, "-m", "agents.bench.latency", "--_echo", endpoint])
+        self.echo = ChildProc([sys.executable, "-m", "agents.bench.latency", "--_echo", endpoint])
         bus.subscribe_raw(_PONG, self._on_pong)
         self.pub = bus.publisher(_PING, reliable=True, express=True)
 
@@ -285,7 +292,7 @@ class _Pipeline:
         self.pubs = [bus.publisher(keys.agent_key(sw, a, "uwb"), reliable=True, express=True)
                      for a in self.ids]
         self.agents = [
-            _Proc([sys.executable, "-m", "agents.agent", "--id", a, "--scenario", scenario_arg,
+            ChildProc([sys.executable, "-m", "agents.agent", "--id", a, "--scenario", scenario_arg,
                    "--connect", endpoint])
             for a in self.ids
         ]
@@ -338,10 +345,10 @@ class _Pipeline:
         self.n_pub = 0
 
     def block(self, seconds: float) -> None:
-        cpu0 = sum(_cpu_s(p.p.pid) for p in self.agents)
+        cpu0 = sum(cpu_seconds(p.p.pid) for p in self.agents)
         self.index = _paced(len(self.ids), self.rate_hz, seconds, self.sync, self._send,
                             first=self.index)
-        self.cpu_s += sum(_cpu_s(p.p.pid) for p in self.agents) - cpu0
+        self.cpu_s += sum(cpu_seconds(p.p.pid) for p in self.agents) - cpu0
         self.block_s += seconds
 
     def result(self) -> dict[str, Any]:
@@ -415,7 +422,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     block_s = args.block if 0 < args.block < args.duration else args.duration
     n_blocks = max(1, round(args.duration / block_s))
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     with Bus.open(BusOptions(listen=(endpoint,))) as bus:
         floor = _RawFloor(bus, endpoint, n_streams=args.agents, rate_hz=args.rate_hz,
                           sync=args.sync)

@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
 import signal
 import subprocess
@@ -39,8 +40,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from swarm.process import cpu_seconds
+
 P99_LIMIT_MS = 10.0
-_CLK_TCK = os.sysconf("SC_CLK_TCK")
 #: (role, words that identify it in a child's argv), first match wins
 _ROLES = (("vehicles", " vehicles "), ("bridge", " bridge mavlink "), ("agent", " agent "),
           ("recorder", " record "), ("report", " report "), ("router", " router "))
@@ -71,22 +73,13 @@ def _children(ppid: int) -> dict[int, str]:
     return out
 
 
-def _cpu_ticks(pid: int) -> int | None:
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            fields = f.read().rsplit(")", 1)[1].split()
-        return int(fields[11]) + int(fields[12])  # utime + stime
-    except (OSError, ValueError, IndexError):
-        return None
-
-
 class CpuSampler:
     """CPU time of the launcher and its children between :meth:`begin` and :meth:`end`."""
 
     def __init__(self, launcher_pid: int) -> None:
         self.pid = launcher_pid
         self._t0: float | None = None
-        self._first: dict[int, tuple[str, int]] = {}
+        self._first: dict[int, tuple[str, float]] = {}
         self.result: dict[str, Any] = {}
 
     def begin(self) -> None:
@@ -95,9 +88,9 @@ class CpuSampler:
         self._t0 = time.monotonic()
         self._load0 = os.getloadavg()[0]
         for pid, cmd in procs.items():
-            ticks = _cpu_ticks(pid)
-            if ticks is not None:
-                self._first[pid] = ("launcher" if pid == self.pid else _role(cmd), ticks)
+            cpu_s = cpu_seconds(pid)
+            if not math.isnan(cpu_s):
+                self._first[pid] = ("launcher" if pid == self.pid else _role(cmd), cpu_s)
 
     def end(self) -> None:
         if self._t0 is None or self.result:  # not begun, or already ended
@@ -105,10 +98,10 @@ class CpuSampler:
         wall_s = time.monotonic() - self._t0
         per_role: dict[str, list[float]] = {}
         for pid, (role, t0) in self._first.items():
-            t1 = _cpu_ticks(pid)
-            if t1 is None:
+            t1 = cpu_seconds(pid)
+            if math.isnan(t1):
                 continue
-            per_role.setdefault(role, []).append((t1 - t0) / _CLK_TCK / wall_s * 100.0)
+            per_role.setdefault(role, []).append((t1 - t0) / wall_s * 100.0)
         self.result = {
             "window_s": wall_s,
             "load1": os.getloadavg()[0],

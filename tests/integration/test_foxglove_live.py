@@ -33,6 +33,7 @@ from swarm import keys
 from swarm import messages as msgs
 from swarm.bus import Bus, BusOptions
 from swarm.config import load_scenario
+from swarm.process import cpu_seconds
 from swarm.sim import simulate
 
 pytestmark = pytest.mark.integration
@@ -434,12 +435,6 @@ def test_server_status_channel_reports_counters(live_server: FoxgloveLive) -> No
         assert body["invalid"] == 1 and body["clients"] >= 1 and body["subscriptions"] == 1
 
 
-def _proc_cpu_s(pid: int) -> float:
-    """utime + stime of a process, s (Linux /proc)."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
 def _serve_pid(port: int) -> int:
     for p in live_processes():
         if "serve" in p.argv and f"127.0.0.1:{port}" in p.argv:
@@ -534,7 +529,7 @@ def test_swarm_up_serves_foxglove_and_a_stuck_client_does_not_slow_the_agents(
         # so that the machine's own load drifts over both kinds of window alike)
         server_pid = _serve_pid(port)
         flight0 = time.time_ns()
-        cpu0, wall0 = _proc_cpu_s(server_pid), time.monotonic()
+        cpu0, wall0 = cpu_seconds(server_pid), time.monotonic()
         windows: list[tuple[int, int]] = []
         for k in range(5):
             if k % 2 == 0:
@@ -549,7 +544,7 @@ def test_swarm_up_serves_foxglove_and_a_stuck_client_does_not_slow_the_agents(
             stuck.ws.socket.shutdown(socket.SHUT_RDWR)  # and it vanishes
             stuck = None
         flight1 = time.time_ns()
-        cpu1, wall1 = _proc_cpu_s(server_pid), time.monotonic()
+        cpu1, wall1 = cpu_seconds(server_pid), time.monotonic()
         rc = proc.wait(150)
     finally:
         stop.set()

@@ -41,6 +41,7 @@ import pytest
 from _swarm import assert_nothing_lost, no_children_left
 
 from agents.bench.scale import CpuSampler, _children, run_up
+from swarm.process import cpu_seconds
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
@@ -79,13 +80,6 @@ def _set_affinity(pids: list[int], cpus: set[int]) -> int:
             except OSError:
                 continue
     return n
-
-
-def _cpu_s(pid: int) -> float:
-    """utime + stime of ``pid``, s."""
-    with open(f"/proc/{pid}/stat") as f:
-        fields = f.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 class LoadWindow:
@@ -150,7 +144,7 @@ class LoadWindow:
                 _set_affinity(self._pids, self.all_cpus)
             for p in procs:
                 try:
-                    self.busy_cpu_s.append(_cpu_s(p.pid))
+                    self.busy_cpu_s.append(cpu_seconds(p.pid))
                 except OSError:
                     self.busy_cpu_s.append(0.0)
                 p.kill()
