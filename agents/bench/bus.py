@@ -44,6 +44,8 @@ SWARM = "bench"
 #: subscriber's wait for the last samples after the window, s
 _DRAIN_S = 1.0
 _WARMUP_S = 1.5
+#: the subscriber's and the publisher's start-up, before the warm-up, s
+_START_S = 6.0
 
 
 def _ids(n_keys: int) -> list[str]:
@@ -132,7 +134,7 @@ def run_case(*, burst: int, express: str, subscribe: str, rate: float, n_keys: i
     procs = [router]
     try:
         router.wait_ready(20.0)
-        start_ns = time.time_ns() + round(4e9)  # the clients' start-up, before the warm-up
+        start_ns = time.time_ns() + round(_START_S * 1e9)  # the clients' start-up
         from_ns = start_ns + round(_WARMUP_S * 1e9)
         to_ns = from_ns + round(duration_s * 1e9)
         common = ["--connect", endpoint, "--keys", str(n_keys), "--from-ns", str(from_ns),
@@ -144,6 +146,9 @@ def run_case(*, burst: int, express: str, subscribe: str, rate: float, n_keys: i
                          "--express", express, *common])
         procs.append(pub)
         pub.wait_ready(20.0)
+        if time.time_ns() > from_ns:
+            raise RuntimeError(f"the clients took more than {_START_S + _WARMUP_S:g} s to "
+                               "start; the window would miss samples")
         roles = {"publisher": pub, "router": router, "subscriber": sub}
         _sleep_until(from_ns)
         cpu0 = {r: cpu_seconds(p.p.pid) for r, p in roles.items()}
@@ -232,8 +237,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ValueError as err:
         p.error(str(err))
     for sub, exp, burst in itertools.product(subscribe, express, bursts):
-        r = run_case(burst=burst, express=exp, subscribe=sub, rate=ns.rate, n_keys=ns.keys,
-                     duration_s=ns.duration)
+        try:
+            r = run_case(burst=burst, express=exp, subscribe=sub, rate=ns.rate,
+                         n_keys=ns.keys, duration_s=ns.duration)
+        except (RuntimeError, ValueError, IndexError) as err:  # a child that did not run
+            print(f"swarm bench bus: burst {burst}, express {exp}, {sub}: {err}",
+                  file=sys.stderr)
+            return 1
         if not ns.json:
             print(_line(r), flush=True)
         print(json.dumps(r), flush=True)
