@@ -57,7 +57,7 @@ def _pub_main(ns: argparse.Namespace) -> int:
     now until ``to_ns`` (epoch ns), each Uwb's ``t_ns`` its put time."""
     from swarm import keys
     from swarm.bus import Bus, BusOptions
-    from swarm.messages import Uwb, encode
+    from swarm.messages import Uwb
 
     ids = _ids(ns.keys)
     with Bus.open(BusOptions(mode="client", connect=(ns.connect,))) as bus:
@@ -75,8 +75,8 @@ def _pub_main(ns: argparse.Namespace) -> int:
             for _ in range(ns.burst):
                 i = next(k)
                 seq += 1
-                pubs[i].put_bytes(encode(Uwb(agent=ids[i], t_ns=time.time_ns(), seq=seq,
-                                             pos_m=(1.25, -3.5, 2.0), err_m=0.1)))
+                pubs[i].put(Uwb(agent=ids[i], t_ns=time.time_ns(), seq=seq,
+                                pos_m=(1.25, -3.5, 2.0), err_m=0.1))
             due += period_ns
             delay = (due - time.monotonic_ns()) / 1e9
             if delay > 0:
