@@ -93,7 +93,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="agents and bridges per host process, each host on one zenoh session "
                    "(1: one process per agent, as on real UAVs; auto, the default: 1 up to "
                    f"{PACK_SINGLE_MAX_UAVS} UAVs, else about {PACK_HOSTS_PER_CORE} hosts "
-                   "per core)")
+                   "per core; faster than real time by the load UAVs x --speed, so that "
+                   "paper at --speed 4 is one host of 4)")
     from logs.foxglove_live import add_foxglove_arguments
 
     add_foxglove_arguments(p, control=True)
@@ -118,7 +119,7 @@ def config_from_args(ns: argparse.Namespace) -> UpConfig:
     router = ns.router or (not ns.mesh and len(scenario.ids) >= ROUTER_MIN_UAVS)
     sitl_binary, sitl_defaults, px4_dir = _sitl_args(ns, scenario, mavlink)
     # --secure runs each agent with its own identity: auto means one per process then
-    pack = 1 if ns.secure and ns.pack == "auto" else _pack_arg(ns.pack, len(scenario.ids))
+    pack = 1 if ns.secure and ns.pack == "auto" else _pack_arg(ns.pack, len(scenario.ids), ns.speed)
     if pack > 1 and ns.secure:
         raise ValueError("--pack > 1 and --secure exclude each other (an agent host would "
                          "need every one of its agents' identities)")
@@ -137,10 +138,10 @@ def config_from_args(ns: argparse.Namespace) -> UpConfig:
                     foxglove_backlog=ns.foxglove_backlog, pack=pack)
 
 
-def _pack_arg(text: str, n_uavs: int) -> int:
+def _pack_arg(text: str, n_uavs: int, speed: float = 1.0) -> int:
     """``--pack``: a whole number >= 1 or ``auto`` (:func:`agents.launch.plan.auto_pack`)."""
     if text == "auto":
-        return auto_pack(n_uavs, os.cpu_count())
+        return auto_pack(n_uavs, os.cpu_count(), speed)
     try:
         k = int(text)
     except ValueError:

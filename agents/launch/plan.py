@@ -82,15 +82,33 @@ PACK_SINGLE_MAX_UAVS: Final[int] = 8
 #: so that the hosts' GILs still let both cores work while zenoh's per-process costs
 #: (sessions, routes, cold caches per delivered sample) are paid once per host.
 PACK_HOSTS_PER_CORE: Final[int] = 2
+#: ``--pack auto`` at ``--speed`` > 1: the most load (agents x speed) one host carries; 16
+#: is a 16-UAV swarm's at speed 1, which four hosts of 4 carried at 14 % of a core each.
+PACK_HOST_LOAD: Final[float] = 16.0
 
 
-def auto_pack(n_uavs: int, cores: int | None) -> int:
+def auto_pack(n_uavs: int, cores: int | None, speed: float = 1.0) -> int:
     """``--pack auto``: agents per host process for a swarm of ``n_uavs`` on ``cores``
-    cores (``os.cpu_count()``; None counts as 1): 1 up to :data:`PACK_SINGLE_MAX_UAVS`
-    UAVs, else ceil(n / (PACK_HOSTS_PER_CORE * cores)), i.e. about two hosts per core."""
+    cores (``os.cpu_count()``; None counts as 1) flown at ``--speed`` ``speed``.
+
+    At speed 1: 1 up to :data:`PACK_SINGLE_MAX_UAVS` UAVs, else ceil(n / (PACK_HOSTS_PER_CORE
+    * cores)), i.e. about two hosts per core. Faster than real time every stream runs
+    ``speed`` times as fast, so the swarm loads the machine like n * speed UAVs: above
+    PACK_SINGLE_MAX_UAVS of that load, the agents are packed so that no host carries more
+    than :data:`PACK_HOST_LOAD` (agents * speed), and never fewer per host than at speed 1.
+    The paper's 4 UAVs at speed 4 (the soak) are then one host of 4: with one process per
+    agent that run broke its links on this 2-core VM (−6.5 m, 1402 holds, 2026-12-24),
+    packed it held.
+    """
     if n_uavs <= PACK_SINGLE_MAX_UAVS:
-        return 1
-    return max(1, math.ceil(n_uavs / (PACK_HOSTS_PER_CORE * max(1, cores or 1))))
+        k = 1
+    else:
+        k = max(1, math.ceil(n_uavs / (PACK_HOSTS_PER_CORE * max(1, cores or 1))))
+    load = n_uavs * speed
+    if speed > 1.0 and load > PACK_SINGLE_MAX_UAVS:
+        hosts = max(1, math.ceil(load / PACK_HOST_LOAD))
+        k = max(k, math.ceil(n_uavs / hosts))
+    return k
 
 
 def vehicle_tick_hz(speed: float) -> float:

@@ -85,7 +85,13 @@ def test_pack_auto_rule_and_flag() -> None:
 
     assert [auto_pack(n, 2) for n in (1, 4, 8, 9, 16, 32, 64)] == [1, 1, 1, 3, 4, 8, 16]
     assert auto_pack(64, 8) == 4 and auto_pack(16, None) == 8
+    # faster than real time a swarm loads the machine like n * speed UAVs: the paper's 4
+    # at speed 4 (the soak) are one host of 4; at speed 2 (load 8) one agent per process
+    assert auto_pack(4, 2, 4.0) == 4 and auto_pack(4, 2, 3.0) == 4
+    assert auto_pack(4, 2, 2.0) == 1 and auto_pack(4, 2, 0.5) == 1
+    assert auto_pack(8, 2, 4.0) == 4 and auto_pack(16, 2, 4.0) == 4 and auto_pack(64, 2, 2.0) == 16
     assert _pack_arg("2", 4) == 2 and _pack_arg("auto", 4) == 1
+    assert _pack_arg("auto", 4, 4.0) == 4 and _pack_arg("3", 4, 4.0) == 3
     for bad in ("0", "-1", "two", "1.5"):
         with pytest.raises(ValueError, match="--pack"):
             _pack_arg(bad, 4)
@@ -105,6 +111,7 @@ def test_pack_defaults_to_auto_and_secure_keeps_one_per_process(tmp_path) -> Non
     cfg = config_from_args(build_parser().parse_args([str(big)]))
     assert cfg.pack == auto_pack(16, os.cpu_count()) > 1
     assert config_from_args(build_parser().parse_args(["paper"])).pack == 1
+    assert config_from_args(build_parser().parse_args(["paper", "--speed", "4"])).pack == 4
     # --secure: each agent has its own identity, so auto is one agent per process, and an
     # explicit K > 1 is refused
     assert config_from_args(build_parser().parse_args([str(big), "--secure"])).pack == 1
