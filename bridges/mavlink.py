@@ -93,7 +93,7 @@ from bridges._mav_px4 import Px4Setpoints
 from bridges._mav_sequence import STEP, BridgeError, CommandError, Sequencer
 from bridges._mav_telemetry import AutopilotTelemetry
 from bridges._mav_watchdog import Watchdog
-from swarm.process import add_log_options, setup_logging, stop_event_on_signals
+from swarm.process import add_log_options, settle_heap, setup_logging, stop_event_on_signals
 
 if TYPE_CHECKING:
     from swarm.messages import VehicleState
@@ -594,6 +594,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except BusError as err:
         print(f"{prog}: {err}", file=sys.stderr)
         return 1
+    settle_heap()
     try:
         if args.id is not None:
             return _run_one(bus, cfgs[0], stop)

@@ -89,7 +89,7 @@ from bridges._mav import (
     yaw_enu_to_ned,
     yaw_ned_to_enu,
 )
-from swarm.process import add_log_options, setup_logging, stop_event_on_signals
+from swarm.process import add_log_options, settle_heap, setup_logging, stop_event_on_signals
 
 if TYPE_CHECKING:
     from swarm.config import Scenario
@@ -951,6 +951,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             info = [{"id": v.agent_id, "sysid": v.sysid, "port": port}
                     for v, port in zip(fleet.vehicles, fleet.ports, strict=True)]
             print(json.dumps({"vehicles": info, "autopilot": args.autopilot}), flush=True)
+            settle_heap()
 
         try:
             fleet.run(stop, ready=_ready)

@@ -55,6 +55,7 @@ from logs import foxglove as fg
 from logs._mcapio import McapFormatError, McapWriter, scan
 from swarm import keys as _keys
 from swarm import messages as _msgs
+from swarm.process import settle_heap
 
 if TYPE_CHECKING:
     from swarm.config import Scenario
@@ -445,6 +446,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 previous[sig] = signal.signal(sig, on_signal)
             recorder.start()
             print(f"ready: recording {_keys.swarm_glob(swarm)} to {out}", flush=True)
+            settle_heap()
             try:
                 recorder.run()
             finally:

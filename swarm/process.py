@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import gc
 import logging
 import math
 import os
@@ -18,7 +19,7 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 __all__ = [
-    "add_log_options", "catch_stop_signals", "cpu_seconds", "setup_logging",
+    "add_log_options", "catch_stop_signals", "cpu_seconds", "settle_heap", "setup_logging",
     "stop_event_on_signals", "stop_on_signals",
 ]
 
@@ -100,3 +101,16 @@ def cpu_seconds(pid: int) -> float:
         return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
     except (OSError, IndexError, ValueError):
         return math.nan
+
+
+def settle_heap() -> None:
+    """Once a daemon has started (imports done, its session open): collect, then move
+    every object alive into the permanent generation (:func:`gc.freeze`).
+
+    Its ~40k start-up objects (zenoh, numpy, msgspec, pymavlink's dialect) then take part
+    in no later collection: a full one took 11.5 ms of them on an idle machine, and
+    collections of 13-50 ms stalled the recorder and a bridge host in a speed-4 flight
+    (2026-12-24), where 37.5 ms of delay on an own sample is a hold. Objects made later
+    are collected as before; freezing only stops re-scanning what lives for the run."""
+    gc.collect()
+    gc.freeze()

@@ -154,9 +154,11 @@ def _run_one(scenario: Any, agent_id: str, opts: Any, kwargs: dict[str, Any],
              stop: threading.Event) -> int:
     """One agent on its own session (the real deployment: one process per UAV)."""
     from agents.agent.runtime import AgentRuntime
+    from swarm.process import settle_heap
 
     with AgentRuntime(scenario, agent_id, opts, **kwargs) as agent:
         print(f"ready agent {agent_id} swarm {scenario.swarm}", flush=True)
+        settle_heap()
         return agent.run(stop)
 
 
@@ -168,6 +170,7 @@ def _run_host(scenario: Any, ids: list[str], opts: Any, kwargs: dict[str, Any],
     others fly on. Returns 1 if any worker died, else 0."""
     from agents.agent.runtime import AgentRuntime, agent_logger
     from swarm import bus as busmod
+    from swarm.process import settle_heap
 
     with contextlib.ExitStack() as stack:
         bus = stack.enter_context(busmod.Bus.open(opts))
@@ -176,6 +179,7 @@ def _run_host(scenario: Any, ids: list[str], opts: Any, kwargs: dict[str, Any],
             agent = stack.enter_context(AgentRuntime(scenario, agent_id, bus=bus, **kwargs))
             agents.append(agent)
             print(f"ready agent {agent_id} swarm {scenario.swarm}", flush=True)
+        settle_heap()
         dead: list[str] = []
         while not stop.wait(0.5):
             for agent in agents:
