@@ -108,9 +108,10 @@ def settle_heap() -> None:
     every object alive into the permanent generation (:func:`gc.freeze`).
 
     Its ~40k start-up objects (zenoh, numpy, msgspec, pymavlink's dialect) then take part
-    in no later collection: a full one took 11.5 ms of them on an idle machine, and
-    collections of 13-50 ms stalled the recorder and a bridge host in a speed-4 flight
-    (2026-12-24), where 37.5 ms of delay on an own sample is a hold. Objects made later
-    are collected as before; freezing only stops re-scanning what lives for the run."""
+    in no later collection: a full one took 11.5 ms of them on an idle machine (0.0 ms
+    frozen), and a speed-4 run (2026-12-24, its start-up included) showed collections of
+    5-13 ms in every role and one of 50 ms in the recorder, where 37.5 ms of delay on an
+    own sample is a hold. Objects made later are collected as before; freezing only stops
+    re-scanning what lives for the run."""
     gc.collect()
     gc.freeze()
