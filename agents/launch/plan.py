@@ -97,8 +97,9 @@ def auto_pack(n_uavs: int, cores: int | None, speed: float = 1.0) -> int:
     PACK_SINGLE_MAX_UAVS of that load, the agents are packed so that no host carries more
     than :data:`PACK_HOST_LOAD` (agents * speed), and never fewer per host than at speed 1.
     The paper's 4 UAVs at speed 4 (the soak) are then one host of 4: with one process per
-    agent that run broke its links on this 2-core VM (−6.5 m, 1402 holds, 2026-12-24),
-    packed it held.
+    agent that run broke its links on this 2-core VM (−6.5 m, 1402 holds, 2026-12-24);
+    packed, the links came within centimetres (held once in three), and packed with the
+    heaps settled (:func:`swarm.process.settle_heap`) three runs in a row held (0.21-0.24 m).
     """
     if n_uavs <= PACK_SINGLE_MAX_UAVS:
         k = 1
