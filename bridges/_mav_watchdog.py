@@ -5,6 +5,17 @@ States (``state``, published as ``VehicleState.watchdog``): ``start`` (not strea
 yet), ``ok`` (a fresh cmd), ``zero`` (stale cmd or the agent gone: zero velocity),
 and latched for good: ``failsafe:<action>``, ``land`` and ``estop`` (operator controls).
 Times are this process's monotonic seconds. Owned by the bridge's one thread.
+
+Two ages of the latest cmd, for two decisions:
+
+- **Forward or zero**: from when the agent *sent* it (its ``t_ns`` on our clock,
+  :class:`swarm.clock.SenderClocks` in the bridge), so a cmd that waited in zenoh's
+  queue or behind a starved thread is as old as it is. A track velocity 0.6 s old is
+  not the agent's command any more: a starved companion computer must not forward it
+  to an autopilot that flies it until its own timeout (ArduCopter's GUID_TIMEOUT, 3 s).
+- **Failsafe** (LAND / LOITER, latched for good): from when the last cmd *arrived*.
+  Commands that keep coming late (a backlog) are zeroed, not a reason to end the
+  flight; the failsafe is for an agent that has fallen silent.
 """
 
 from __future__ import annotations
@@ -34,15 +45,19 @@ class Watchdog:
         self.latched: str | None = None  # "land", "estop", "failsafe:<action>"
         self.override: Vec3 | None = None
         self._cmd_vel_enu: Vec3 = (0.0, 0.0, 0.0)
-        self._cmd_mono: float | None = None
+        self._cmd_mono: float | None = None  # when the latest cmd arrived
+        self._cmd_sent_mono: float | None = None  # when it was sent, on our clock
         self._agent_alive: bool | None = None
         self._lost_mono: float | None = None
         self._stream_since: float | None = None
 
     # ---- inputs -----------------------------------------------------------------------
-    def on_cmd(self, vel_enu: Vec3, mono: float) -> None:
+    def on_cmd(self, vel_enu: Vec3, mono: float, sent_mono: float | None = None) -> None:
+        """A cmd that arrived at ``mono`` and was sent at ``sent_mono`` (our clock, never
+        later than ``mono``; None: not known, the arrival stands for it)."""
         self._cmd_vel_enu = vel_enu
         self._cmd_mono = mono
+        self._cmd_sent_mono = mono if sent_mono is None else min(mono, sent_mono)
 
     def on_alive(self, alive: bool, mono: float) -> None:
         self._agent_alive = alive
@@ -59,7 +74,7 @@ class Watchdog:
         """The take-off's own velocity is done: commands from now on (older ones do not
         count; the cmd age counts from now)."""
         self.override = None
-        self._cmd_mono = None
+        self._cmd_mono = self._cmd_sent_mono = None
         self._stream_since = mono
 
     def control(self, action: str) -> bool:
@@ -80,9 +95,10 @@ class Watchdog:
         if self.latched is not None:
             return None, None
         since = self._cmd_mono if self._cmd_mono is not None else self._stream_since
-        age = now - (since if since is not None else now)
+        age = now - (since if since is not None else now)  # of the arrival: the failsafe's
+        sent_age = age if self._cmd_sent_mono is None else now - self._cmd_sent_mono
         lost = self._agent_alive is False
-        if not lost and self._cmd_mono is not None and age <= self.cfg.cmd_timeout_s:
+        if not lost and self._cmd_mono is not None and sent_age <= self.cfg.cmd_timeout_s:
             self.state = "ok"
             return self._cmd_vel_enu, None
         stale_for = age - self.cfg.cmd_timeout_s
@@ -96,7 +112,9 @@ class Watchdog:
                         action.upper())
             return None, "LAND" if action == "land" else "LOITER"
         if self.state != "zero":
-            log.warning("%s: cmd stale (%.2f s%s) -> zero velocity", self.cfg.agent_id, age,
-                        ", agent gone" if lost else "")
+            waited = sent_age - age if self._cmd_mono is not None else 0.0
+            log.warning("%s: cmd stale (%.2f s old%s%s) -> zero velocity", self.cfg.agent_id,
+                        sent_age, f", {waited:.2f} s of it before it arrived" if waited > 0.01
+                        else "", ", agent gone" if lost else "")
         self.state = "zero"
         return (0.0, 0.0, 0.0), None

@@ -32,9 +32,11 @@ the MAV_RESULT and the autopilot's last STATUSTEXT):
    The command's yaw rate is not used: the cameras' sectors are fixed to the body, so the
    heading is held.
 
-Watchdog (monotonic clock of this process, from each ``cmd``'s arrival): a ``cmd`` older
-than ``--cmd-timeout`` (0.5 s), or the agent's liveliness token gone -> zero velocity
-(``watchdog = "zero"``); still nothing after a further ``--failsafe-timeout`` -> the
+Watchdog (monotonic clock of this process): a ``cmd`` older than ``--cmd-timeout`` (0.5 s),
+counted from when the agent sent it (its ``t_ns``, mapped onto our clock by
+:class:`swarm.clock.SenderClocks`: the time it waited in zenoh's queue or behind a starved
+thread counts), or the agent's liveliness token gone -> zero velocity (``watchdog =
+"zero"``); no ``cmd`` arriving for a further ``--failsafe-timeout`` -> the
 ``--failsafe-action`` (LOITER/hold or LAND), after which streaming stops and the autopilot
 holds or lands on its own (``watchdog = "failsafe:<action>"``, latched). Before the first
 ``cmd`` the clock starts when streaming starts.
@@ -93,6 +95,7 @@ from bridges._mav_px4 import Px4Setpoints
 from bridges._mav_sequence import STEP, BridgeError, CommandError, Sequencer
 from bridges._mav_telemetry import AutopilotTelemetry
 from bridges._mav_watchdog import Watchdog
+from swarm.clock import SenderClocks
 from swarm.process import add_log_options, settle_heap, setup_logging, stop_event_on_signals
 
 if TYPE_CHECKING:
@@ -227,6 +230,9 @@ class MavlinkBridge:
         self.counters = LinkCounters()
         self.telemetry = AutopilotTelemetry(config.agent_id)
         self.guard = Watchdog(config)
+        # when each cmd was sent, on our clock: the agent's t_ns (its epoch clock, rate 1)
+        # mapped by the lower envelope of arrival vs send (robust to one-way delay)
+        self._clocks = SenderClocks()
         self.px4 = Px4Setpoints(config.climb_mps)
         self.sequencer = Sequencer(config, self.telemetry, self.guard, self.counters,
                                    command_long=self._command_long,
@@ -275,7 +281,9 @@ class MavlinkBridge:
                 if item.agent != self.cfg.agent_id:
                     continue
                 vel = tuple(float(c) for c in item.vel_mps)
-                self.guard.on_cmd(vel, mono)  # type: ignore[arg-type]
+                sent_ns = self._clocks.observe("cmd", int(item.t_ns), round(mono * 1e9),
+                                               known_rate=1.0)
+                self.guard.on_cmd(vel, mono, sent_ns / 1e9)  # type: ignore[arg-type]
                 new_cmd = True
             elif kind == "alive":
                 self.guard.on_alive(bool(item), mono)

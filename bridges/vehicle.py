@@ -31,7 +31,10 @@ velocity in OFFBOARD, and the offboard-loss failsafe: no setpoint for COM_OF_LOS
 -> AUTO.LOITER (hold; PX4's action is configurable, hold is what we copy).
 
 Time. Simulated time runs ``--speed`` times wall time; every MAVLink rate and timeout
-above is in simulated seconds. Kinematics (the scenario's ``[vehicle]`` model of the
+above is in simulated seconds. A fleet that falls behind (this process starved of CPU,
+as the overload test does to the whole swarm) acts on each datagram at its arrival, the
+kernel's stamp, with the physics stepped to it (``Fleet.catch_up``): an autopilot is not
+starved by its companion computer's load. Kinematics (the scenario's ``[vehicle]`` model of the
 autopilot's velocity response, by default ArduCopter's as identified on SITL, and wind)
 come from :mod:`swarm.sim`. Each vehicle also acts as its UAV's UWB tag: ``uwb`` samples
 (true ENU position plus the scenario's noise, dropouts and NLOS bias) at the scenario's
@@ -63,7 +66,7 @@ import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import IO, TYPE_CHECKING, Any, Final
 
@@ -100,6 +103,10 @@ __all__ = ["Fleet", "SimVehicle", "UwbPublisher", "VehicleParams", "main", "vehi
 
 DEFAULT_BASE_PORT: Final[int] = 5760
 PORT_STRIDE: Final[int] = 10
+#: the physics' longest sub-step, simulated s
+SUBSTEP_S: Final[float] = 0.02
+#: physics this many ticks behind (this process starved): Fleet.catch_up, datagrams first
+CATCH_UP_TICKS: Final[float] = 2.0
 _FORCE_DISARM_MAGIC: Final[int] = 21196
 _EKF_OK_FLAGS: Final[int] = 0x37F  # attitude, velocities, positions (rel/abs), predictions
 _EKF_BOOT_FLAGS: Final[int] = mavlink2.EKF_ATTITUDE | mavlink2.EKF_CONST_POS_MODE
@@ -753,13 +760,13 @@ class Fleet:
             s.close()
         self.socks = []
 
-    def _drain(self, sock: socket.socket, vehicle: SimVehicle) -> None:
-        """Hand every queued datagram to ``vehicle``.
+    @staticmethod
+    def _read(sock: socket.socket) -> Iterator[tuple[bytes, tuple[str, int], int, int]]:
+        """Every queued datagram: (data, sender, arrival ns, read ns), CLOCK_MONOTONIC.
 
-        The arrival time (``t_ns``, CLOCK_MONOTONIC ns, as the trace's readers expect) is
-        the kernel's receive stamp (SO_TIMESTAMPNS) where Linux gives one, so that setpoint
-        intervals measure the sender's stream and not how late this loop got round to the
-        socket; else the time of the read.
+        The arrival is the kernel's receive stamp (SO_TIMESTAMPNS) where Linux gives one,
+        so that setpoint intervals measure the sender's stream and not how late this loop
+        got round to the socket; else the time of the read.
         """
         while True:
             try:
@@ -773,15 +780,55 @@ class Fleet:
             stamp = _kernel_stamp_ns(ancdata)
             if stamp is not None:  # the kernel stamps CLOCK_REALTIME: shift to monotonic
                 t_ns = min(now_mono_ns, stamp - (time.time_ns() - now_mono_ns))
-            vehicle.receive(data, addr, (now_mono_ns / 1e9 - self._t0_mono) * self.speed, t_ns)
+            yield data, addr, t_ns, now_mono_ns
+
+    def _sim_s(self, mono_ns: int) -> float:
+        return (mono_ns / 1e9 - self._t0_mono) * self.speed
+
+    def _drain(self, sock: socket.socket, vehicle: SimVehicle) -> None:
+        """Hand every queued datagram to ``vehicle``, as of now (the physics is at most a
+        tick behind: :meth:`catch_up` is for when it is further)."""
+        for data, addr, t_ns, read_ns in self._read(sock):
+            vehicle.receive(data, addr, self._sim_s(read_ns), t_ns)
+
+    def catch_up(self, t_s: float) -> None:
+        """Advance to simulated time ``t_s`` when this process fell behind (starved): each
+        datagram that waited in a socket takes effect at its arrival, and each UWB slot
+        on the way is sampled from the physics of its time.
+
+        A real autopilot is not starved by its companion computer's load: it acts on a
+        setpoint when the setpoint arrives, and a tag ranges where the UAV is. So the
+        datagrams are read first and the physics walks to ``t_s`` in sub-steps
+        (``SUBSTEP_S``), each datagram applied at the first sub-step boundary at or after
+        its arrival, the tag slots due by each boundary sent from there. Read late and
+        applied at the read, a setpoint that came during the starvation acted only from
+        then, and the vehicle flew the one before it the whole time.
+        """
+        pending = []
+        for k, (sock, veh) in enumerate(zip(self.socks, self.vehicles, strict=True)):
+            for data, addr, t_ns, _read_ns in self._read(sock):
+                pending.append((self._sim_s(t_ns), k, t_ns, data, addr, veh))
+        pending.sort(key=lambda item: (item[0], item[1]))
+        i = 0
+        while True:
+            while i < len(pending) and pending[i][0] <= self.t_sim_s:
+                _t, _k, t_ns, data, addr, veh = pending[i]
+                veh.receive(data, addr, self.t_sim_s, t_ns)
+                i += 1
+            if self.t_sim_s >= t_s:
+                break
+            self.step(min(t_s, self.t_sim_s + SUBSTEP_S))
+            self._uwb(self.t_sim_s)
+        for _t, _k, t_ns, data, addr, veh in pending[i:]:  # stamped after t_s: now
+            veh.receive(data, addr, self.t_sim_s, t_ns)
 
     def step(self, t_s: float) -> None:
-        """Advance every vehicle to simulated time ``t_s`` (sub-steps of <= 20 ms)."""
+        """Advance every vehicle to simulated time ``t_s`` (sub-steps of <= SUBSTEP_S)."""
         n = len(self.vehicles)
         dt_total = t_s - self.t_sim_s
         if dt_total <= 0:
             return
-        steps = max(1, math.ceil(dt_total / 0.02))
+        steps = max(1, math.ceil(dt_total / SUBSTEP_S))
         dt = dt_total / steps
         for s in range(steps):
             t0 = self.t_sim_s + s * dt
@@ -845,13 +892,18 @@ class Fleet:
     def _serve(self, stop: threading.Event, poller: selectors.BaseSelector) -> None:
         """The run loop: UWB slots, datagrams and physics ticks, each at its deadline."""
         next_tick = next_state = next_stats = self._t0_mono
+        catch_up_s = CATCH_UP_TICKS * self.tick_s * self.speed  # simulated
         while not stop.is_set():
             now = time.monotonic()
+            t_now_s = (now - self._t0_mono) * self.speed
             slot_s = self._uwb_slot_s()
-            if slot_s is not None and slot_s <= (now - self._t0_mono) * self.speed:
-                self._uwb((now - self._t0_mono) * self.speed)
+            behind = t_now_s - self.t_sim_s > catch_up_s
+            # far behind, the tick first: the tags' positions come from the caught-up
+            # physics then, not extrapolated across the starvation
+            if slot_s is not None and slot_s <= t_now_s and not behind:
+                self._uwb(t_now_s)
                 continue
-            if now < next_tick:
+            if now < next_tick and not behind:
                 wake = next_tick if slot_s is None else min(
                     next_tick, self._t0_mono + slot_s / self.speed)
                 for key, _mask in poller.select(max(0.0, wake - now)):
@@ -862,8 +914,11 @@ class Fleet:
             next_tick += self.tick_s
             if next_tick < now:
                 next_tick = now + self.tick_s
-            t_s = (now - self._t0_mono) * self.speed
-            self.step(t_s)
+            t_s = t_now_s
+            if behind:
+                self.catch_up(t_s)
+            else:
+                self.step(t_s)
             t_boot_ms = int(t_s * 1000) & 0xFFFFFFFF
             for v in self.vehicles:
                 v.emit(t_s, t_boot_ms)
@@ -951,8 +1006,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             info = [{"id": v.agent_id, "sysid": v.sysid, "port": port}
                     for v, port in zip(fleet.vehicles, fleet.ports, strict=True)]
             print(json.dumps({"vehicles": info, "autopilot": args.autopilot}), flush=True)
-            settle_heap()
 
+        # before the run: its one collection is then not spent on the simulation's clock
+        settle_heap()
         try:
             fleet.run(stop, ready=_ready)
         finally:

@@ -107,7 +107,7 @@ def auto_pack(n_uavs: int, cores: int | None, speed: float = 1.0) -> int:
         k = max(1, math.ceil(n_uavs / (PACK_HOSTS_PER_CORE * max(1, cores or 1))))
     load = n_uavs * speed
     if speed > 1.0 and load > PACK_SINGLE_MAX_UAVS:
-        hosts = max(1, math.ceil(load / PACK_HOST_LOAD))
+        hosts = math.ceil(load / PACK_HOST_LOAD)  # >= 1: load > PACK_SINGLE_MAX_UAVS here
         k = max(k, math.ceil(n_uavs / hosts))
     return k
 

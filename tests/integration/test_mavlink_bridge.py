@@ -315,3 +315,51 @@ def test_each_cmd_reaches_the_autopilot_at_once(tmp_path: Path, zenoh_endpoint: 
         lags_ms = sorted((arrived[e] - sent[e]) / 1e6 for e in sent)
         assert lags_ms[len(lags_ms) // 2] < 30.0, lags_ms
         del token
+
+
+def test_a_cmd_that_waited_goes_to_the_autopilot_as_zero(tmp_path: Path,
+                                                         zenoh_endpoint: str) -> None:
+    """A cmd's age counts from the agent's stamp, not from its arrival at the bridge.
+
+    A starved companion computer hands the bridge its agent's commands late. A track
+    velocity the agent sent more than ``--cmd-timeout`` ago must reach the autopilot as
+    a zero velocity (which it holds), not as a command that it flies until its own
+    GUID_TIMEOUT (3 s). Here, after fresh cmds east, cmds stamped 0.8 s in the past come
+    at 20 Hz for 2.5 s (longer than ``--failsafe-timeout``): every setpoint meanwhile is
+    zero and no failsafe is taken; fresh cmds then fly again."""
+    base = free_udp_base(1)
+    watch = StateWatch()
+    with procs() as ps, Bus.open(BusOptions(listen=(zenoh_endpoint,))) as bus:
+        bus.subscribe(agent_key("paper", "uav1", "state"), VehicleState, watch)
+        token = bus.liveliness_token(alive_key("paper", "uav1"))
+        veh, trace = _vehicles(tmp_path, base, "--no-uwb")
+        ps.append(veh)
+        ps.append(_bridge(tmp_path, "bridge", "uav1", base, zenoh_endpoint, "--arm",
+                          "--takeoff", "5"))
+        watch.wait(lambda m: m.armed and m.local_pos_m is not None and m.local_pos_m[2] > 4.7,
+                   20, "take-off to 5 m")
+        pub = bus.publisher(agent_key("paper", "uav1", "cmd"), reliable=True)
+        _fly_leg(pub, "uav1", (0.5, 0.0, 0.0), 1.0)
+        late_from_ns = time.monotonic_ns()
+        seq = 100
+        end = time.monotonic() + 2.5
+        while time.monotonic() < end:
+            seq += 1
+            stamp = time.time_ns() - 800_000_000
+            pub.put(VelocityCmd(agent="uav1", t_ns=stamp, seq=seq, vel_mps=(0.0, 0.9, 0.0),
+                                yaw_rate_radps=0.0, mode="track", reason="", src_t_ns=stamp))
+            time.sleep(0.05)
+        late_to_ns = time.monotonic_ns()
+        st = watch.latest()
+        assert st.watchdog == "zero", st.watchdog
+        assert st.mode == "GUIDED" and st.armed  # zeroed, not the failsafe's LAND
+        _fly_leg(pub, "uav1", (0.0, -0.4, 0.0), 0.5)
+        trace.wait(lambda r: r["vel_ned"] == pytest.approx([-0.4, 0.0, 0.0]), 5, "sp", 0)
+        sps = trace.records("sp", 0)
+        late = [r for r in sps if late_from_ns + 60_000_000 < r["t_ns"] < late_to_ns]
+        assert len(late) >= 20, len(late)  # the stream went on: zero setpoints
+        assert all(r["vel_ned"] == [0.0, 0.0, 0.0] for r in late), \
+            sorted({tuple(r["vel_ned"]) for r in late})
+        assert not any(r["vel_ned"][0] > 0.5 for r in sps), "a late cmd was forwarded"
+        assert "mode LAND" not in trace.events(0)
+        del token

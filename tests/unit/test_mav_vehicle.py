@@ -288,3 +288,57 @@ def test_fleet_flies_the_scenarios_vehicle_model() -> None:
             assert np.all(other.vel_mps == 0.0)
     finally:
         fleet.close()
+
+
+def test_a_starved_fleet_applies_each_setpoint_at_its_arrival() -> None:
+    """Fleet.catch_up: a setpoint that waited in the socket while the process did not run
+    takes effect when it arrived (the kernel's stamp), with the physics stepped to it,
+    not when the late loop read it. A real autopilot is not starved by the companion
+    computer's load; without this the vehicle flew the previous setpoint for the whole
+    starvation."""
+    import socket
+    import time
+
+    import numpy as np
+
+    from agents.launch.plan import free_udp_base
+    from bridges.vehicle import Fleet
+    from swarm.config import load_scenario
+
+    tags: list[tuple[int, float]] = []  # vehicle 0's UWB samples: (t_ns, east m)
+    fleet = Fleet(load_scenario("paper"), params=VehicleParams(), base_port=free_udp_base(4),
+                  uwb_sink=lambda k, t_ns, pos: tags.append((t_ns, float(pos[0]))) if k == 0
+                  else None)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        v = fleet.vehicles[0]
+        v.mode, v.armed, v.flying = "GUIDED", True, True
+        v.pos_m[2] = 5.0
+        v.vel_mps = np.array([1.0, 0.0, 0.0])
+        fleet._t0_mono = time.monotonic()
+        v.sp = type(v.sp)(vel_enu_mps=np.array([1.0, 0.0, 0.0]), t_s=0.0)
+        v.guided_expired = False
+        out = _Sink()
+        mav = mavlink2.MAVLink(out, 255, 191)
+        mav.set_position_target_local_ned_send(0, v.sysid, 1, R.MAV_FRAME_LOCAL_NED,
+                                               TYPE_MASK_VEL_YAW, 0, 0, 0, 0.0, 0.0, 0.0,
+                                               0, 0, 0, math.pi / 2, 0)  # stop, facing east
+        time.sleep(0.1)
+        sent_s = fleet.sim_time()
+        tx.sendto(out.packets[0], ("127.0.0.1", fleet.ports[0]))
+        time.sleep(0.5)  # starved: nobody reads the socket
+        fleet.catch_up(fleet.sim_time())
+        assert v.setpoints_received == 1
+        assert v.sp.t_s == pytest.approx(sent_s, abs=0.02)  # not the read, 0.5 s later
+        assert v.sp.vel_enu_mps.tolist() == [0.0, 0.0, 0.0]
+        assert fleet.t_sim_s == pytest.approx(sent_s + 0.5, abs=0.05)
+        # it has been slowing down since the arrival (read late, it would still fly 1 m/s)
+        assert v.vel_mps[0] < 0.5, v.vel_mps
+        # the tag ranged all along (50 Hz), where the vehicle was: slower after the stop
+        assert len(tags) >= 25, len(tags)
+        steps = np.diff([east for _t, east in tags])
+        assert steps[:3].min() > 0.015  # 1 m/s at 50 Hz: 0.02 m per sample
+        assert steps[-3:].max() < 0.6 * steps[:3].min(), steps
+    finally:
+        tx.close()
+        fleet.close()
