@@ -704,6 +704,9 @@ class Fleet:
         self.tick_s = 1.0 / float(tick_hz)
         self.trace = trace
         self.uwb_sink = uwb_sink
+        self.catch_ups = 0  # times the run loop found the physics CATCH_UP_TICKS behind
+        self.max_lag_s = 0.0  # the most it was behind then, simulated s
+        self.max_lag_at_s = 0.0  # from when, simulated s
         rng = np.random.default_rng(scenario.seed if seed is None else seed)
         self.wind = WindModel(scenario.wind, rng)
         self.noise = UwbNoise(scenario.noise, rng)
@@ -804,6 +807,9 @@ class Fleet:
         applied at the read, a setpoint that came during the starvation acted only from
         then, and the vehicle flew the one before it the whole time.
         """
+        self.catch_ups += 1
+        if t_s - self.t_sim_s > self.max_lag_s:
+            self.max_lag_s, self.max_lag_at_s = t_s - self.t_sim_s, self.t_sim_s
         pending = []
         for k, (sock, veh) in enumerate(zip(self.socks, self.vehicles, strict=True)):
             for data, addr, t_ns, _read_ns in self._read(sock):
@@ -888,6 +894,11 @@ class Fleet:
             poller.close()
         for v in self.vehicles:
             self._trace(v.stats())
+        if self.catch_ups:
+            log.warning("the fleet fell behind %d time(s), by up to %.0f ms of simulated time "
+                        "(from t = %.2f s; this process starved of CPU, or a UWB put blocked); "
+                        "each datagram took effect at its arrival", self.catch_ups,
+                        1000 * self.max_lag_s, self.max_lag_at_s)
 
     def _serve(self, stop: threading.Event, poller: selectors.BaseSelector) -> None:
         """The run loop: UWB slots, datagrams and physics ticks, each at its deadline."""

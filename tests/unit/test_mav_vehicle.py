@@ -329,6 +329,7 @@ def test_a_starved_fleet_applies_each_setpoint_at_its_arrival() -> None:
         time.sleep(0.5)  # starved: nobody reads the socket
         fleet.catch_up(fleet.sim_time())
         assert v.setpoints_received == 1
+        assert fleet.catch_ups == 1 and fleet.max_lag_s > 0.5
         assert v.sp.t_s == pytest.approx(sent_s, abs=0.02)  # not the read, 0.5 s later
         assert v.sp.vel_enu_mps.tolist() == [0.0, 0.0, 0.0]
         assert fleet.t_sim_s == pytest.approx(sent_s + 0.5, abs=0.05)
