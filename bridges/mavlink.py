@@ -509,7 +509,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "GLOBAL_POSITION_INT and ATTITUDE, Hz (default 10)")
     p.add_argument("--yaw-mode", choices=("hold", "ignore"), default="hold",
                    help="hold the scenario's yaw (0x09C7) or send velocity only (0x0DC7)")
-    p.add_argument("--cmd-timeout", type=float, default=0.5, help="cmd age -> zero velocity, s")
+    p.add_argument("--cmd-timeout", type=float, default=0.5,
+                   help="cmd age, counted from when the agent sent it -> zero velocity, s")
     p.add_argument("--failsafe-timeout", type=float, default=2.0,
                    help="further seconds without cmd -> failsafe action")
     p.add_argument("--failsafe-action", choices=("loiter", "land"), default="land")

@@ -105,8 +105,8 @@ DEFAULT_BASE_PORT: Final[int] = 5760
 PORT_STRIDE: Final[int] = 10
 #: the physics' longest sub-step, simulated s
 SUBSTEP_S: Final[float] = 0.02
-#: physics this many ticks behind (this process starved): Fleet.catch_up, datagrams first
-CATCH_UP_TICKS: Final[float] = 2.0
+#: physics this many ticks behind (starved, not jitter): Fleet.catch_up, datagrams first
+CATCH_UP_TICKS: Final[float] = 5.0
 _FORCE_DISARM_MAGIC: Final[int] = 21196
 _EKF_OK_FLAGS: Final[int] = 0x37F  # attitude, velocities, positions (rel/abs), predictions
 _EKF_BOOT_FLAGS: Final[int] = mavlink2.EKF_ATTITUDE | mavlink2.EKF_CONST_POS_MODE

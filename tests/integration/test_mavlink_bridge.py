@@ -9,8 +9,10 @@ unsigned packets.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -44,6 +46,27 @@ def _bridge(tmp: Path, name: str, agent: str, port: int, endpoint: str, *extra: 
                 f"udpout:127.0.0.1:{port}", "--rate", str(RATE_HZ), "--cmd-timeout",
                 str(CMD_TIMEOUT_S), "--failsafe-timeout", str(FAILSAFE_S), "--speed", str(SPEED),
                 "--heartbeat-timeout", "5", "--connect", endpoint, *extra)
+
+
+@contextlib.contextmanager
+def _one_flying(tmp: Path, endpoint: str, *bridge_args: str) -> Iterator[
+        tuple[Bus, StateWatch, Trace]]:
+    """uav1's simulated vehicle (no UWB) and its bridge (``bridge_args`` added), taken
+    off to 5 m, with the agent's liveliness token: (bus, uav1's state watch, trace)."""
+    base = free_udp_base(1)
+    watch = StateWatch()
+    with procs() as ps, Bus.open(BusOptions(listen=(endpoint,))) as bus:
+        bus.subscribe(agent_key("paper", "uav1", "state"), VehicleState, watch)
+        token = bus.liveliness_token(alive_key("paper", "uav1"))
+        veh, trace = _vehicles(tmp, base, "--no-uwb")
+        ps.append(veh)
+        ps.append(Proc(tmp, "bridge", "bridges.mavlink", "--id", "uav1", "--mavlink",
+                       f"udpout:127.0.0.1:{base}", "--speed", str(SPEED), "--heartbeat-timeout",
+                       "5", "--connect", endpoint, "--arm", "--takeoff", "5", *bridge_args))
+        watch.wait(lambda m: m.armed and m.local_pos_m is not None and m.local_pos_m[2] > 4.7,
+                   20, "take-off to 5 m")
+        yield bus, watch, trace
+        del token
 
 
 def _cmd(bus_pub, agent: str, seq: int, vel: tuple[float, float, float]) -> None:
@@ -282,19 +305,7 @@ def test_each_cmd_reaches_the_autopilot_at_once(tmp_path: Path, zenoh_endpoint: 
     autopilot 0-200 ms after they were sent and most of a 50 Hz agent's never did, which
     broke a 16-UAV line's links. Here 30 cmds, each with its own velocity, 40 ms apart:
     each must arrive at the vehicle as a setpoint of its own, soon after it was put."""
-    base = free_udp_base(1)
-    watch = StateWatch()
-    with procs() as ps, Bus.open(BusOptions(listen=(zenoh_endpoint,))) as bus:
-        bus.subscribe(agent_key("paper", "uav1", "state"), VehicleState, watch)
-        token = bus.liveliness_token(alive_key("paper", "uav1"))
-        veh, trace = _vehicles(tmp_path, base, "--no-uwb")
-        ps.append(veh)
-        ps.append(Proc(tmp_path, "bridge", "bridges.mavlink", "--id", "uav1", "--mavlink",
-                       f"udpout:127.0.0.1:{base}", "--rate", "10", "--speed", str(SPEED),
-                       "--heartbeat-timeout", "5", "--connect", zenoh_endpoint, "--arm",
-                       "--takeoff", "5"))
-        watch.wait(lambda m: m.armed and m.local_pos_m is not None and m.local_pos_m[2] > 4.7,
-                   20, "take-off to 5 m")
+    with _one_flying(tmp_path, zenoh_endpoint, "--rate", "10") as (bus, _watch, trace):
         pub = bus.publisher(agent_key("paper", "uav1", "cmd"), reliable=True)
         sent: dict[float, int] = {}  # east velocity -> monotonic ns of the put
         for k in range(30):
@@ -314,7 +325,6 @@ def test_each_cmd_reaches_the_autopilot_at_once(tmp_path: Path, zenoh_endpoint: 
         # both clocks are this machine's CLOCK_MONOTONIC; 10 Hz sampling took 0-200 ms
         lags_ms = sorted((arrived[e] - sent[e]) / 1e6 for e in sent)
         assert lags_ms[len(lags_ms) // 2] < 30.0, lags_ms
-        del token
 
 
 def test_a_cmd_that_waited_goes_to_the_autopilot_as_zero(tmp_path: Path,
@@ -327,17 +337,9 @@ def test_a_cmd_that_waited_goes_to_the_autopilot_as_zero(tmp_path: Path,
     GUID_TIMEOUT (3 s). Here, after fresh cmds east, cmds stamped 0.8 s in the past come
     at 20 Hz for 2.5 s (longer than ``--failsafe-timeout``): every setpoint meanwhile is
     zero and no failsafe is taken; fresh cmds then fly again."""
-    base = free_udp_base(1)
-    watch = StateWatch()
-    with procs() as ps, Bus.open(BusOptions(listen=(zenoh_endpoint,))) as bus:
-        bus.subscribe(agent_key("paper", "uav1", "state"), VehicleState, watch)
-        token = bus.liveliness_token(alive_key("paper", "uav1"))
-        veh, trace = _vehicles(tmp_path, base, "--no-uwb")
-        ps.append(veh)
-        ps.append(_bridge(tmp_path, "bridge", "uav1", base, zenoh_endpoint, "--arm",
-                          "--takeoff", "5"))
-        watch.wait(lambda m: m.armed and m.local_pos_m is not None and m.local_pos_m[2] > 4.7,
-                   20, "take-off to 5 m")
+    with _one_flying(tmp_path, zenoh_endpoint, "--rate", str(RATE_HZ), "--cmd-timeout",
+                     str(CMD_TIMEOUT_S), "--failsafe-timeout", str(FAILSAFE_S)) as (
+            bus, watch, trace):
         pub = bus.publisher(agent_key("paper", "uav1", "cmd"), reliable=True)
         _fly_leg(pub, "uav1", (0.5, 0.0, 0.0), 1.0)
         late_from_ns = time.monotonic_ns()
@@ -362,4 +364,3 @@ def test_a_cmd_that_waited_goes_to_the_autopilot_as_zero(tmp_path: Path,
             sorted({tuple(r["vel_ned"]) for r in late})
         assert not any(r["vel_ned"][0] > 0.5 for r in sps), "a late cmd was forwarded"
         assert "mode LAND" not in trace.events(0)
-        del token
