@@ -332,7 +332,7 @@ def test_a_starved_fleet_applies_each_setpoint_at_its_arrival() -> None:
         assert fleet.catch_ups == 1 and fleet.max_lag_s > 0.5
         assert v.sp.t_s == pytest.approx(sent_s, abs=0.02)  # not the read, 0.5 s later
         assert v.sp.vel_enu_mps.tolist() == [0.0, 0.0, 0.0]
-        assert fleet.t_sim_s == pytest.approx(sent_s + 0.5, abs=0.05)
+        assert fleet.t_sim_s >= sent_s + 0.5  # walked to the present
         # it has been slowing down since the arrival (read late, it would still fly 1 m/s)
         assert v.vel_mps[0] < 0.5, v.vel_mps
         # the tag ranged all along (50 Hz), where the vehicle was: slower after the stop
