@@ -810,23 +810,21 @@ class Fleet:
         self.catch_ups += 1
         if t_s - self.t_sim_s > self.max_lag_s:
             self.max_lag_s, self.max_lag_at_s = t_s - self.t_sim_s, self.t_sim_s
-        pending = []
-        for k, (sock, veh) in enumerate(zip(self.socks, self.vehicles, strict=True)):
-            for data, addr, t_ns, _read_ns in self._read(sock):
-                pending.append((self._sim_s(t_ns), k, t_ns, data, addr, veh))
-        pending.sort(key=lambda item: (item[0], item[1]))
+        # (arrival ns, vehicle index, data, sender), in order of arrival
+        pending = sorted((t_ns, k, data, addr) for k, sock in enumerate(self.socks)
+                         for data, addr, t_ns, _read_ns in self._read(sock))
         i = 0
         while True:
-            while i < len(pending) and pending[i][0] <= self.t_sim_s:
-                _t, _k, t_ns, data, addr, veh = pending[i]
-                veh.receive(data, addr, self.t_sim_s, t_ns)
+            while i < len(pending) and self._sim_s(pending[i][0]) <= self.t_sim_s:
+                t_ns, k, data, addr = pending[i]
+                self.vehicles[k].receive(data, addr, self.t_sim_s, t_ns)
                 i += 1
             if self.t_sim_s >= t_s:
                 break
             self.step(min(t_s, self.t_sim_s + SUBSTEP_S))
             self._uwb(self.t_sim_s)
-        for _t, _k, t_ns, data, addr, veh in pending[i:]:  # stamped after t_s: now
-            veh.receive(data, addr, self.t_sim_s, t_ns)
+        for t_ns, k, data, addr in pending[i:]:  # arrived after t_s was read: now
+            self.vehicles[k].receive(data, addr, self.t_sim_s, t_ns)
 
     def step(self, t_s: float) -> None:
         """Advance every vehicle to simulated time ``t_s`` (sub-steps of <= SUBSTEP_S)."""
