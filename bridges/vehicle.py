@@ -810,9 +810,11 @@ class Fleet:
         self.catch_ups += 1
         if t_s - self.t_sim_s > self.max_lag_s:
             self.max_lag_s, self.max_lag_at_s = t_s - self.t_sim_s, self.t_sim_s
-        # (arrival ns, vehicle index, data, sender), in order of arrival
-        pending = sorted((t_ns, k, data, addr) for k, sock in enumerate(self.socks)
-                         for data, addr, t_ns, _read_ns in self._read(sock))
+        # (arrival ns, vehicle index, data, sender), in order of arrival; a stable sort on
+        # (arrival, index) keeps one socket's datagrams of one stamp in the order read
+        pending = sorted(((t_ns, k, data, addr) for k, sock in enumerate(self.socks)
+                          for data, addr, t_ns, _read_ns in self._read(sock)),
+                         key=lambda item: (item[0], item[1]))
         i = 0
         while True:
             while i < len(pending) and self._sim_s(pending[i][0]) <= self.t_sim_s:
