@@ -6,7 +6,9 @@ every 15 s wall) runs ``swarm up SCENARIO --duration S --speed X --out DIR --jso
 from the launcher's ``sent start`` to its ``sent land``, samples the resident set size
 (``VmRSS`` in ``/proc/<pid>/status``) of the launcher and of each of its children. It
 prints, per process, RSS at the end of the warm-up (the baseline: imports done, caches and
-zenoh buffers filled), at the end, the largest, and the growth from the baseline; then the
+zenoh buffers filled), at the end, the largest, the growth from the baseline and the slope
+over the run's second half (a leak grows to the end; a backlog's high-water mark does
+not); then the
 flight's verdict from the report: links held, smallest margin, messages lost on the keys
 that must lose none (uwb, pose, cmd, ctl; the latest-wins ``state`` and ``status`` are
 counted apart, as in ``swarm bench scale``), hold/stale events.
@@ -89,19 +91,43 @@ class RssSampler:
             self._thread.join(5.0)
             self._sample()  # the last figure, at land
 
-    def summary(self, warmup_s: float) -> dict[str, dict[str, float]]:
-        """name -> {baseline_kib, end_kib, max_kib, growth} (growth: end / baseline - 1)."""
+    def summary(self, warmup_s: float) -> dict[str, dict[str, Any]]:
+        """name -> {first_kib, baseline_kib, end_kib, max_kib, samples, growth (end /
+        baseline - 1), late_kib_per_min, series}.
+
+        ``late_kib_per_min``: the least-squares slope of RSS over the second half of the
+        samples after the warm-up, KiB per wall minute: about 0 when the growth is a
+        high-water mark reached early (a backlog's buffers, the allocator's arenas),
+        positive to the end for a leak. ``series``: every sample, [wall s since the
+        start, KiB]."""
         out = {}
         for name, series in sorted(self.samples.items()):
             if len(series) < 2:
                 continue
-            after = [kib for t, kib in series if t >= warmup_s]
-            base = after[0] if len(after) >= 2 else series[0][1]
+            after = [(t, kib) for t, kib in series if t >= warmup_s]
+            base = after[0][1] if len(after) >= 2 else series[0][1]
             end = series[-1][1]
             out[name] = {"first_kib": series[0][1], "baseline_kib": base, "end_kib": end,
                          "max_kib": max(k for _, k in series), "samples": len(series),
-                         "growth": end / base - 1.0 if base else 0.0}
+                         "growth": end / base - 1.0 if base else 0.0,
+                         "late_kib_per_min": late_slope_kib_per_min(after or series),
+                         "series": [[round(t, 1), kib] for t, kib in series]}
         return out
+
+
+def late_slope_kib_per_min(series: Sequence[tuple[float, int]]) -> float:
+    """Least-squares slope of (wall s, KiB) over the second half of ``series``, KiB per
+    minute (0.0 with fewer than 3 samples there)."""
+    late = series[len(series) // 2:]
+    if len(late) < 3:
+        return 0.0
+    n = len(late)
+    t_mean = sum(t for t, _ in late) / n
+    k_mean = sum(k for _, k in late) / n
+    var = sum((t - t_mean) ** 2 for t, _ in late)
+    if var <= 0:
+        return 0.0
+    return 60.0 * sum((t - t_mean) * (k - k_mean) for t, k in late) / var
 
 
 def run_soak(scenario: str, duration_s: float, speed: float, out_dir: Path, *,
@@ -137,11 +163,12 @@ def run_soak(scenario: str, duration_s: float, speed: float, out_dir: Path, *,
 def _table(r: dict[str, Any]) -> str:
     lines = [f"soak {r['scenario']}: {r['duration_s']:.0f} s at speed {r['speed']:g} "
              f"({r['wall_s']:.0f} s wall), exit {r['exit_code']}, run in {r['out']}",
-             f"{'process':<28} {'first':>9} {'baseline':>9} {'end':>9} {'max':>9} {'growth':>8}"]
+             f"{'process':<28} {'first':>9} {'baseline':>9} {'end':>9} {'max':>9} {'growth':>8} "
+             f"{'late KiB/min':>12}"]
     for name, s in r["rss"].items():
         lines.append(f"{name:<28} {s['first_kib'] / 1024:8.1f}M {s['baseline_kib'] / 1024:8.1f}M "
                      f"{s['end_kib'] / 1024:8.1f}M {s['max_kib'] / 1024:8.1f}M "
-                     f"{100 * s['growth']:+7.1f}%")
+                     f"{100 * s['growth']:+7.1f}% {s['late_kib_per_min']:+12.0f}")
     if "error" in r:
         lines.append("no verdict from swarm up; its last output:\n" + r["error"])
     else:

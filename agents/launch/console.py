@@ -53,7 +53,11 @@ class LaunchConsole:
         self.rich.print(f"[dim]{time.strftime('%H:%M:%S')}[/] {text}")
 
     def error(self, err: BaseException | str) -> None:
-        self.rich.print(f"[bold red]swarm up:[/] {err}", highlight=False)
+        """``err`` as it is: a child's log lines quoted there keep their brackets (PX4's
+        ``WARN  [failsafe] ...`` is not rich markup)."""
+        from rich.markup import escape
+
+        self.rich.print(f"[bold red]swarm up:[/] {escape(str(err))}", highlight=False)
 
     @contextmanager
     def progress(self, total_s: float) -> Iterator[tuple[Progress, TaskID]]:
@@ -83,8 +87,10 @@ class LaunchConsole:
         word = "links held" if held else ("LINK BROKEN" if verdict else "no verdict")
         self.rich.print(f"[{style}]{word}[/]  min margin {fmt_m(low)}  "
                         f"(verdict from {verdict.get('source') if verdict else '-'})")
+        from rich.markup import escape
+
         for failure in failures:
-            self.rich.print(f"[red]  - {failure.splitlines()[0]}[/]", highlight=False)
+            self.rich.print(f"[red]  - {escape(failure.splitlines()[0])}[/]", highlight=False)
         self.rich.print(f"run directory  {out_dir}")
         if mcap_path is not None:
             self.rich.print(f"recording      {mcap_path}")

@@ -116,8 +116,8 @@ class Flight:
                     f"{a} ({'no state' if a not in heights else airborne_text(*heights[a])})"
                     for a in missing)
                 bridge = self.supervisor.named(f"bridge-{missing[0]}")
-                raise bridge.child.failure(
-                    f"did not get {detail} airborne (>= {target:.1f} m) within {timeout_s:.0f} s")
+                raise self.supervisor.failure(bridge, f"did not get {detail} airborne (>= "
+                                                      f"{target:.1f} m) within {timeout_s:.0f} s")
 
     # ---- the start gate ---------------------------------------------------------------
     def start_gate(self) -> dict[str, str]:

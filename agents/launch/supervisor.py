@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -41,6 +42,12 @@ RECORDER_STOP_TIMEOUT_S: Final[float] = 30.0
 SITL_LISTEN_TIMEOUT_S: Final[float] = 30.0
 #: Bound for the router's 'ready' line, s.
 ROUTER_READY_TIMEOUT_S: Final[float] = 20.0
+#: A SITL log line worth quoting when its vehicle's bridge fails (PX4's WARN/ERROR lines,
+#: its pre-flight and failsafe messages): a take-off that fails is often the autopilot's
+#: own doing, and its log says why.
+_AUTOPILOT_WARNING = re.compile(r"\b(WARN|ERROR|Fail|failsafe|terminat)", re.IGNORECASE)
+#: How many of those lines (the last, each once) a failure quotes.
+AUTOPILOT_WARNINGS_QUOTED: Final[int] = 6
 
 
 class ChildError(SwarmError, RuntimeError):
@@ -247,6 +254,26 @@ class Supervisor:
         (``bridge-uav3`` in ``bridges-uav3`` with ``--pack``)."""
         return next(p for p in self.procs if p.child.name == name or name in p.members)
 
+    def failure(self, p: Proc, what: str) -> ChildError:
+        """``p``'s ChildError (see :meth:`Child.failure`); for a bridge whose autopilot is a
+        SITL instance of this run, also that instance's last warnings."""
+        err = p.child.failure(what)
+        if p.group != "bridge":
+            return err
+        quoted = []
+        for bridge in p.members or (p.child.name,):
+            sitl = next((q for q in self.procs if q.group == "sitl"
+                         and q.child.name == "sitl-" + bridge.removeprefix("bridge-")), None)
+            if sitl is None:
+                continue
+            lines = [ln.strip() for ln in sitl.child.log_text().splitlines()
+                     if _AUTOPILOT_WARNING.search(ln)]
+            last = list(dict.fromkeys(reversed(lines)))[:AUTOPILOT_WARNINGS_QUOTED][::-1]
+            if last:
+                quoted.append(f"last warnings of {sitl.child.log_path}:\n"
+                              + "\n".join("    " + ln for ln in last))
+        return ChildError("\n".join([str(err), *quoted])) if quoted else err
+
     def started(self, group: str) -> bool:
         """Whether any process of ``group`` was started (a start-up can fail before)."""
         return any(p.group == group and p.child.proc is not None for p in self.procs)
@@ -333,7 +360,7 @@ class Supervisor:
                     news.append((name, f"{name} exited in flight (code "
                                        f"{p.child.proc.returncode}); {what}"))
                 continue
-            raise p.child.failure("exited unexpectedly")
+            raise self.failure(p, "exited unexpectedly")
         return news
 
     def stop_everything(self, failures: list[str]) -> None:

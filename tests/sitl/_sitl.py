@@ -167,6 +167,49 @@ def wait_for(what: str, cond: Any, timeout_s: float, step_s: float = 0.2) -> Any
         time.sleep(step_s)
 
 
+#: PX4 v1.15.2 SITL's fault (seen once in CI, 2026-12-24, one instance of four, loaded):
+#: its interval-scheduled simulated sensors (baro, compass, GPS, battery; all on the
+#: hp_default work queue, while PX4's other work went on) stopped the moment it armed,
+#: and PX4 then failed safe on the ground. PX4's own doing, not the swarm's.
+PX4_SENSORS_STOPPED = "Preflight Fail: No valid data from Baro"
+
+
+class SimulatorFault(Exception):
+    """The simulated autopilot broke by itself (not the swarm): the flight may be flown
+    again, once."""
+
+
+def simulator_fault(run: Path) -> str | None:
+    """Which SITL instance of the run in ``run`` shows a known fault of its own, or None."""
+    for log in sorted((run / "logs").glob("sitl-*.log")):
+        text = log.read_text(errors="replace")
+        armed = text.find("Armed by external command")
+        if armed >= 0 and PX4_SENSORS_STOPPED in text[armed:]:
+            return f"{log}: PX4's simulated sensors stopped after it armed"
+    return None
+
+
+def wait_for_start(up: subprocess.Popen[bytes], console: Path, timeout_s: float,
+                   run: Path | None = None) -> None:
+    """Wait until the launcher ``up`` (its stderr in ``console``) has sent ``start``.
+
+    Fails the test, quoting the console, at once when ``up`` exits first (a vehicle that
+    did not take off ends the run long before ``timeout_s``), or after ``timeout_s``.
+    SimulatorFault instead when ``up`` exited and a SITL instance of ``run`` shows a
+    fault of its own (:func:`simulator_fault`)."""
+    deadline = time.monotonic() + timeout_s
+    while "sent start" not in (text := console.read_text(errors="replace")):
+        why = (f"swarm up exited ({up.returncode})" if up.poll() is not None
+               else f"timed out after {timeout_s:.0f} s" if time.monotonic() > deadline
+               else None)
+        if why is not None:
+            fault = simulator_fault(run) if run is not None and up.poll() is not None else None
+            if fault is not None:
+                raise SimulatorFault(f"{fault} ({why} before it sent start)")
+            pytest.fail(f"{why} before it sent start; {console}:\n{text[-3000:]}")
+        time.sleep(1.0)
+
+
 def child_argv(run: Path, name: str) -> list[str] | None:
     """The argv ``swarm up`` started child ``name`` with (its log's first line)."""
     log = run / "logs" / f"{name}.log"

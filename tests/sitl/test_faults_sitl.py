@@ -30,6 +30,7 @@ from _sitl import (
     stop_group,
     swarm_argv,
     wait_for,
+    wait_for_start,
 )
 
 pytestmark = SITL_MARKS
@@ -44,7 +45,7 @@ def test_bridge_killed_mid_flight_the_copter_stops_and_the_swarm_holds(tmp_path:
         up = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=err, start_new_session=True)
     obs = None
     try:
-        wait_for("the start", lambda: "sent start" in console.read_text(errors="replace"), 400, 1.0)
+        wait_for_start(up, console, 400)
         bridge = child_argv(run, "bridge-uav2")
         assert bridge is not None
         endpoint = bridge[bridge.index("--connect") + 1]
@@ -203,7 +204,7 @@ def test_agent_killed_and_restarted_mid_flight_the_swarm_holds(tmp_path: Path) -
     obs = None
     again: subprocess.Popen[bytes] | None = None
     try:
-        wait_for("the start", lambda: "sent start" in console.read_text(errors="replace"), 400, 1.0)
+        wait_for_start(up, console, 400)
         agent = child_argv(run, "agent-uav2")
         assert agent is not None
         obs = Observer(agent[agent.index("--connect") + 1], "paper")

@@ -21,6 +21,7 @@ import signal
 import subprocess
 import threading
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +31,7 @@ from _sitl import (
     PX4_DIR,
     PX4_MARKS,
     Observer,
+    SimulatorFault,
     assert_flight_ok,
     child_argv,
     no_process_left,
@@ -37,6 +39,7 @@ from _sitl import (
     stop_group,
     swarm_argv,
     wait_for,
+    wait_for_start,
     yaw_errors_in_flight_deg,
 )
 
@@ -112,11 +115,24 @@ def test_bridge_killed_mid_flight_px4_leaves_offboard_and_the_swarm_holds(
     stream and leaves OFFBOARD for Hold by itself (COM_OF_LOSS_T, COM_OBL_RC_ACT), still
     armed, its true position at rest; uav2's agent holds with the reason, the agents
     sensing it hold too, no link breaks; swarm up lands the others, reports the dead
-    bridge and leaves nothing running."""
+    bridge and leaves nothing running.
+
+    Flown again, once, when a PX4 instance broke by itself before the start
+    (:data:`_sitl.PX4_SENSORS_STOPPED`); a second fault fails the test."""
+    try:
+        _kill_the_bridge_in_flight(tmp_path / "try1")
+    except SimulatorFault as fault:
+        no_process_left(tmp_path / "try1" / "run")
+        warnings.warn(f"flying again: {fault}", stacklevel=1)
+        _kill_the_bridge_in_flight(tmp_path / "try2")
+
+
+def _kill_the_bridge_in_flight(tmp: Path) -> None:
     from bridges.px4_sih import px4_ports
 
-    run = tmp_path / "run"
-    console = tmp_path / "console.log"
+    tmp.mkdir()
+    run = tmp / "run"
+    console = tmp / "console.log"
     argv = swarm_argv("up", "paper", "--autopilot", "px4-sih", "--px4-dir", PX4_DIR,
                       "--position-source", "uwb", "--duration", "30", "--start-timeout",
                       "120", "--json", "--out", str(run))
@@ -127,8 +143,7 @@ def test_bridge_killed_mid_flight_px4_leaves_offboard_and_the_swarm_holds(
     with open(console, "wb") as err:
         up = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=err, start_new_session=True)
     try:
-        wait_for("the start", lambda: "sent start" in console.read_text(errors="replace"),
-                 RUN_TIMEOUT_S, 1.0)
+        wait_for_start(up, console, RUN_TIMEOUT_S, run)
         bridge = child_argv(run, "bridge-uav2")
         assert bridge is not None
         obs = Observer(bridge[bridge.index("--connect") + 1], "paper")

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pytest
+
 from agents.launch.plan import VEHICLE_TICK_MAX_HZ, vehicle_tick_hz
 
 
@@ -78,8 +80,6 @@ def test_pack_2_puts_two_agents_in_each_host_process(tmp_path) -> None:
 
 
 def test_pack_auto_rule_and_flag() -> None:
-    import pytest
-
     from agents.launch.cli import _pack_arg
     from agents.launch.plan import auto_pack
 
@@ -99,8 +99,6 @@ def test_pack_auto_rule_and_flag() -> None:
 
 def test_pack_defaults_to_auto_and_secure_keeps_one_per_process(tmp_path) -> None:
     import os
-
-    import pytest
 
     from agents.launch.cli import build_parser, config_from_args
     from agents.launch.plan import auto_pack
@@ -137,6 +135,60 @@ def test_a_dead_host_reports_its_agents_dead(tmp_path) -> None:
     assert sup.dead_in_flight == {"agents-uav1", "agent-uav1", "agent-uav2"}
     assert len(news) == 1 and "agent-uav1, agent-uav2" in news[0][1] and "code 3" in news[0][1]
     assert sup.check_children(flying=True) == []  # once
+
+
+#: the end of a PX4 SITL log whose simulated sensors stopped at arming (CI, 2026-12-24)
+_PX4_LOG_TAIL = """INFO  [commander] Ready for takeoff!
+INFO  [commander] Armed by external command
+INFO  [commander] Takeoff detected
+WARN  [health_and_arming_checks] Preflight Fail: No valid data from Baro 0
+WARN  [health_and_arming_checks] Preflight Fail: No valid data from Compass 0
+WARN  [health_and_arming_checks] Preflight Fail: Battery unhealthy
+WARN  [failsafe] Failsafe activated
+WARN  [mc_pos_control] Failsafe: blind land
+WARN  [health_and_arming_checks] Preflight Fail: No valid data from Baro 0
+WARN  [health_and_arming_checks] Preflight Fail: Flight termination active
+INFO  [commander] Disarmed by lockdown
+"""
+
+
+@pytest.mark.parametrize("packed", [False, True], ids=["alone", "packed"])
+def test_a_failed_bridge_quotes_its_autopilots_warnings(tmp_path, packed: bool) -> None:
+    """A bridge that exits before the flight (its take-off failed) is reported with the
+    last warnings of its SITL instance's log, each once, in order; other lines are not."""
+    import sys
+
+    from agents.launch.supervisor import Child, ChildError, Proc, Supervisor
+
+    sup = Supervisor(tmp_path)
+    for agent, text in (("uav3", _PX4_LOG_TAIL), ("uav4", "INFO  [commander] armed\n")):
+        log = tmp_path / f"sitl-{agent}.log"
+        log.write_text(f"$ px4 -i {agent[-1]}\n{text}")
+        sup.add([Proc(Child(f"sitl-{agent}", ["px4"], log), "sitl")])
+    name = "bridges-uav3" if packed else "bridge-uav3"
+    bridge = Child(name, [sys.executable, "-c", "raise SystemExit('take-off not reached')"],
+                   tmp_path / f"{name}.log")
+    sup.add([Proc(bridge, "bridge", members=("bridge-uav3", "bridge-uav4") if packed else ())])
+    bridge.start()
+    bridge.proc.wait(timeout=10)
+    try:
+        with pytest.raises(ChildError) as caught:
+            sup.check_children(flying=False)
+    finally:
+        bridge.close()
+    text = str(caught.value)
+    assert f"{name} exited unexpectedly (exited with code 1)" in text
+    assert "take-off not reached" in text  # the bridge's own last lines, as before
+    quoted = text.split(f"last warnings of {tmp_path / 'sitl-uav3.log'}:\n", 1)[1]
+    assert [ln.strip() for ln in quoted.splitlines()] == [
+        "WARN  [health_and_arming_checks] Preflight Fail: No valid data from Compass 0",
+        "WARN  [health_and_arming_checks] Preflight Fail: Battery unhealthy",
+        "WARN  [failsafe] Failsafe activated",
+        "WARN  [mc_pos_control] Failsafe: blind land",
+        "WARN  [health_and_arming_checks] Preflight Fail: No valid data from Baro 0",
+        "WARN  [health_and_arming_checks] Preflight Fail: Flight termination active",
+    ]
+    assert "sitl-uav4.log" not in text  # nothing to quote there
 
 
 def test_pack_2_puts_two_bridges_in_each_host_with_a_link_per_id(tmp_path) -> None:
