@@ -241,6 +241,16 @@ class Px4Sih(Backend):
     #: recorded on SIH, uav3>uav4 kept +0.17-0.28 m (truth) with the filter's velocity,
     #: +0.24-0.35 m with PX4's (README "Flying PX4 SITL").
     velocity_source = "autopilot"
+    #: One CPU per instance. PX4 v1.15.2 SITL, four instances on two cores, now and then
+    #: stops running every interval-scheduled work item the moment it arms (simulated
+    #: baro, compass, GPS and battery, load_mon, manual_control), then fails safe on the
+    #: ground (CI, 2026-12-24). Our reading of its posix timer queue (platforms/posix
+    #: drv_hrt.cpp): a callout runs with the queue's lock released and a periodic call is
+    #: re-entered after it, so a thread that re-schedules that call meanwhile, from the
+    #: other core, enters it twice and the list loses what follows. On one CPU, PX4's
+    #: threads (SCHED_FIFO where it may set that) do not run beside the timer thread's
+    #: callout. Measured: README "Flying PX4 SITL".
+    pin_to_one_cpu = True
 
     def __init__(self, px4_dir: Path | None = None) -> None:
         self.px4_dir = px4_dir

@@ -465,6 +465,9 @@ class Backend(abc.ABC):
     #: positions (``swarm agent --velocity-source``): the position filter's here
     #: (ArduCopter SITL's flights were measured with it)
     velocity_source: str = "filter"
+    #: whether each instance runs on one CPU of its own choosing (``swarm up`` spreads
+    #: them over the CPUs it may use): see :class:`bridges.px4_sih.Px4Sih`
+    pin_to_one_cpu: bool = False
 
     @abc.abstractmethod
     def instance_ports(self, instance: int) -> tuple[tuple[int, ...], tuple[int, ...]]:

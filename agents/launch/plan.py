@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import datetime as dt
 import math
+import os
 import random
 import socket
 from collections.abc import Callable
@@ -270,9 +271,10 @@ class Planner:
 
     def _proc(self, name: str, group: str, argv: list[str], *, token: str | None = None,
               ready: Callable[[str], bool] | None = None, cwd: Path | None = None,
-              env: dict[str, str] | None = None,
+              env: dict[str, str] | None = None, cpus: tuple[int, ...] | None = None,
               tokens: tuple[str, ...] = (), members: tuple[str, ...] = ()) -> Proc:
-        return Proc(Child(name, argv, self.paths.logs_dir / f"{name}.log", cwd=cwd, env=env),
+        return Proc(Child(name, argv, self.paths.logs_dir / f"{name}.log", cwd=cwd, env=env,
+                          cpus=cpus),
                     group, token, ready, tokens, members)
 
     def router(self, endpoint: str) -> Proc:
@@ -351,11 +353,14 @@ class Planner:
         self.sitl_specs = backend.plan(self.scenario, instances=self.sitl_lease.instances,
                                        run_dir=self.paths.out_dir)
         procs: list[Proc] = []
-        for spec in self.sitl_specs:
+        cpus = sorted(os.sched_getaffinity(0))
+        for k, spec in enumerate(self.sitl_specs):
             spec.prepare()
             procs.append(self._proc(f"sitl-{spec.agent}", "sitl", spec.argv(),
                                     ready=backend.ready_line, cwd=spec.workdir,
-                                    env=spec.env()))
+                                    env=spec.env(),
+                                    cpus=(cpus[k % len(cpus)],) if backend.pin_to_one_cpu
+                                    else None))
         instances = ["--scenario", self.cfg.scenario, "--instances",
                      ",".join(str(s.instance) for s in self.sitl_specs)]
         if backend.name == sitl.ArduCopterSitl.name and sitl.has_gusts(self.scenario.wind):

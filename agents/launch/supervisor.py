@@ -29,8 +29,8 @@ from typing import IO, Any, Final
 from swarm.errors import SwarmError
 from swarm.process import catch_stop_signals
 
-__all__ = ["Child", "ChildError", "Proc", "StopSignals", "Supervisor", "ready_word", "stop_all",
-           "swarm_argv"]
+__all__ = ["Child", "ChildError", "Proc", "StopSignals", "Supervisor", "on_cpus", "ready_word",
+           "stop_all", "swarm_argv"]
 
 #: Poll period of the bounded waits below, s (a wait on a condition, never a fixed delay).
 _POLL_S = 0.05
@@ -60,12 +60,35 @@ def swarm_argv(*words: str) -> list[str]:
     return [sys.executable, "-m", "swarm.cli", *words]
 
 
+#: ``python -c _PINNED CPUS PROGRAM ARGS...``: PROGRAM on the CPUs in CPUS ("0" or
+#: "0,1"), set before the exec so that every thread it starts inherits them (set on a
+#: running process, the affinity reaches only its main thread). A CPU set the kernel
+#: refuses leaves the program unpinned.
+_PINNED = """import os, sys
+try:
+    os.sched_setaffinity(0, {int(c) for c in sys.argv[1].split(",")})
+except OSError as err:
+    print(f"not pinned to CPU {sys.argv[1]}: {err}", file=sys.stderr, flush=True)
+os.execvp(sys.argv[2], sys.argv[2:])
+"""
+
+
+def on_cpus(argv: Sequence[str], cpus: Iterable[int]) -> list[str]:
+    """The argv that runs ``argv`` with all its threads on ``cpus`` (see ``_PINNED``)."""
+    return [sys.executable, "-c", _PINNED, ",".join(str(c) for c in sorted(set(cpus))),
+            *argv]
+
+
 class Child:
-    """One supervised process: ``name`` for messages, its argv and its log file."""
+    """One supervised process: ``name`` for messages, its argv and its log file.
+
+    ``cpus``: the CPUs it runs on (all of its threads), None: wherever the kernel likes."""
 
     def __init__(self, name: str, argv: Sequence[str], log_path: Path, *,
-                 env: Mapping[str, str] | None = None, cwd: Path | None = None) -> None:
+                 env: Mapping[str, str] | None = None, cwd: Path | None = None,
+                 cpus: Iterable[int] | None = None) -> None:
         self.name = name
+        self.cpus = None if cpus is None else tuple(sorted(set(cpus)))
         self.cwd = None if cwd is None else Path(cwd)
         self.argv = list(argv)
         self.log_path = Path(log_path)
@@ -80,9 +103,13 @@ class Child:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         self._log = open(self.log_path, "wb")  # noqa: SIM115 - closed in stop()/close()
         self._log.write(("$ " + " ".join(self.argv) + "\n").encode())
+        argv = self.argv
+        if self.cpus:
+            self._log.write(f"# on CPU {','.join(map(str, self.cpus))}\n".encode())
+            argv = on_cpus(argv, self.cpus)
         self._log.flush()
         self.proc = subprocess.Popen(
-            self.argv, stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT,
+            argv, stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT,
             env=self.env, start_new_session=True, cwd=self.cwd,
         )
         self.started_mono_s = time.monotonic()

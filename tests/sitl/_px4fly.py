@@ -49,6 +49,7 @@ def fly(px4_dir: Path, work: Path, *, instance: int, params: dict[str, float] | 
     The PX4 process is stopped on the way out, whatever happens."""
     from pymavlink import mavutil
 
+    from agents.launch.supervisor import on_cpus
     from bridges import px4_sih
     from bridges._mav import PX4_MODES, TYPE_MASK_VEL_YAW
 
@@ -58,7 +59,9 @@ def fly(px4_dir: Path, work: Path, *, instance: int, params: dict[str, float] | 
                            rate_hz=25.0)
     spec.prepare()
     log = open(work / "px4.log", "wb")  # noqa: SIM115 - closed below
-    proc = subprocess.Popen(spec.argv(), cwd=work, env=spec.env(), stdout=log,
+    # on one CPU, as swarm up runs PX4 (bridges.px4_sih.Px4Sih.pin_to_one_cpu)
+    argv = on_cpus(spec.argv(), (min(os.sched_getaffinity(0)),))
+    proc = subprocess.Popen(argv, cwd=work, env=spec.env(), stdout=log,
                             stderr=subprocess.STDOUT, start_new_session=True)
     conn = mavutil.mavlink_connection(spec.bridge_url, source_system=245,
                                       source_component=191)

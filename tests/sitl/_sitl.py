@@ -167,10 +167,10 @@ def wait_for(what: str, cond: Any, timeout_s: float, step_s: float = 0.2) -> Any
         time.sleep(step_s)
 
 
-#: PX4 v1.15.2 SITL's fault (seen once in CI, 2026-12-24, one instance of four, loaded):
-#: its interval-scheduled simulated sensors (baro, compass, GPS, battery; all on the
-#: hp_default work queue, while PX4's other work went on) stopped the moment it armed,
-#: and PX4 then failed safe on the ground. PX4's own doing, not the swarm's.
+#: PX4 v1.15.2 SITL's own fault (CI, 2026-12-24, and here; README "Flying PX4 SITL", one
+#: CPU per instance): every interval-scheduled work item (the simulated baro, compass,
+#: GPS and battery among them) stopped the moment it armed, while its other work went
+#: on, and PX4 failed safe on the ground. Not the swarm's doing.
 PX4_SENSORS_STOPPED = "Preflight Fail: No valid data from Baro"
 
 

@@ -191,6 +191,32 @@ def test_a_failed_bridge_quotes_its_autopilots_warnings(tmp_path, packed: bool) 
     assert "sitl-uav4.log" not in text  # nothing to quote there
 
 
+def test_a_child_on_one_cpu_runs_all_its_threads_there(tmp_path) -> None:
+    """Child(cpus=...) pins the program before it starts: a thread it starts later runs
+    on that CPU too; a CPU it may not use leaves it unpinned, saying so in its log. The
+    log's first line is still the program's own argv."""
+    import os
+    import sys
+
+    from agents.launch.supervisor import Child
+
+    probe = ("import os, threading; t = threading.Thread(target=lambda: print("
+             "'thread', sorted(os.sched_getaffinity(0)))); t.start(); t.join()")
+    cpu = max(os.sched_getaffinity(0))
+    for name, cpus, want in (("one", (cpu,), [cpu]),
+                             ("refused", (4096,), sorted(os.sched_getaffinity(0)))):
+        child = Child(name, [sys.executable, "-c", probe], tmp_path / f"{name}.log",
+                      cpus=cpus).start()
+        try:
+            assert child.proc.wait(timeout=20) == 0
+        finally:
+            child.close()
+        lines = child.log_text().splitlines()
+        assert lines[0] == f"$ {sys.executable} -c {probe}"
+        assert f"thread {want}" in lines, lines
+        assert ("not pinned to CPU 4096" in child.log_text()) == (name == "refused")
+
+
 def test_pack_2_puts_two_bridges_in_each_host_with_a_link_per_id(tmp_path) -> None:
     argvs = _bridge_argvs("paper", tmp_path, pack=2)
     one = _bridge_argvs("paper", tmp_path)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import io
+import os
 import socket
 import stat
 from pathlib import Path
@@ -136,6 +137,10 @@ def test_launch_plan_with_px4(tmp_path: Path) -> None:
             assert px4.argv[:3] == [str(root / "bin" / "px4"), "-i", str(instances[k])]
             assert px4.cwd == tmp_path / "run" / "sitl" / agent
             assert (px4.cwd / "rc-hook" / "px4-rc.mavlink").is_file()
+            # each PX4 on one CPU, the instances spread over the CPUs we may use
+            cpus = sorted(os.sched_getaffinity(0))
+            assert px4.cpus == (cpus[k % len(cpus)],), px4.cpus
+            assert children[f"bridge-{agent}"].child.cpus is None
             bridge = children[f"bridge-{agent}"].child.argv
             port = px4_sih.px4_ports(instances[k])["bridge"]
             assert bridge[bridge.index("--mavlink") + 1] == f"udpin:127.0.0.1:{port}"
