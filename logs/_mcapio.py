@@ -83,6 +83,14 @@ class McapFormatError(SwarmError, ValueError):
 
 
 # ----------------------------------------------------------------------------- writer
+def _records(records: Iterable[object]) -> bytes:
+    """``records`` (mcap.records objects) serialized one after the other."""
+    out = RecordBuilder()
+    for record in records:
+        record.write(out)  # type: ignore[attr-defined]
+    return out.end()
+
+
 class McapWriter:
     """Chunked, zstd-compressed, fully indexed MCAP writer over a binary stream.
 
@@ -116,7 +124,11 @@ class McapWriter:
         self._pos = 0
         self._schemas: dict[int, Schema] = {}
         self._channels: dict[int, Channel] = {}
-        self._chunk_indexes: list[ChunkIndex] = []
+        # The summary's ChunkIndex records, serialized as each chunk closes: a ChunkIndex
+        # object with its per-channel dict is ~2.4 KB, the record ~350 bytes, and a
+        # recorder holds one per chunk until it closes the file (a 30-minute speed-4
+        # soak has ~900; the recorder's RSS grew 169 KiB/min with the objects).
+        self._chunk_index_records = bytearray()
         self._attachment_indexes: list[AttachmentIndex] = []
         self._metadata_indexes: list[MetadataIndex] = []
         self._counts: dict[int, int] = {}
@@ -282,12 +294,12 @@ class McapWriter:
             out += struct.pack("<HI", channel_id, 8 * n)
             out += struct.pack(f"<{n}Q", *flat)
         self._write(out)
-        self._chunk_indexes.append(ChunkIndex(
+        self._chunk_index_records += _records([ChunkIndex(
             message_start_time=self._chunk_start_ns, message_end_time=self._chunk_end_ns,
             chunk_start_offset=chunk_offset, chunk_length=chunk_length,
             message_index_offsets=offsets, message_index_length=len(out),
             compression="zstd", compressed_size=len(compressed), uncompressed_size=len(raw),
-        ))
+        )])
         self._chunk_count += 1
         self._buf = bytearray()
         self._index = {}
@@ -303,10 +315,9 @@ class McapWriter:
         summary = RecordBuilder()
         offsets: list[SummaryOffset] = []
 
-        def group(opcode: int, records: Iterable[object]) -> None:
+        def group(opcode: int, records: Iterable[object] | bytes) -> None:
             start = summary.count
-            for record in records:
-                record.write(summary)  # type: ignore[attr-defined]
+            summary.write(records if isinstance(records, bytes) else _records(records))
             if summary.count > start:
                 offsets.append(SummaryOffset(
                     group_opcode=opcode, group_start=summary_start + start,
@@ -323,7 +334,7 @@ class McapWriter:
             message_start_time=self._start_ns or 0, message_end_time=self._end_ns,
             channel_message_counts=dict(self._counts),
         )])
-        group(Opcode.CHUNK_INDEX, self._chunk_indexes)
+        group(Opcode.CHUNK_INDEX, bytes(self._chunk_index_records))
         group(Opcode.ATTACHMENT_INDEX, self._attachment_indexes)
         group(Opcode.METADATA_INDEX, self._metadata_indexes)
         summary_offset_start = summary_start + summary.count
