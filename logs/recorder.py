@@ -451,9 +451,13 @@ def main(argv: Sequence[str] | None = None) -> int:
                 recorder.run()
             finally:
                 recorder.unsubscribe()
-        writer.finish()
-        dt = time.monotonic() - t0
-        print(f"swarm record: {writer.stats.line()} in {dt:.1f} s -> {out}", flush=True)
+            # The file is complete before the session closes: zenoh's close can block for
+            # seconds (about 10 s, then "close operation timed out": eclipse-zenoh/zenoh
+            # #2675, #2012), and a supervisor that loses patience first must not leave the
+            # recording without its summary (test_netns in CI, 2026-12-24: no footer).
+            writer.finish()
+            dt = time.monotonic() - t0
+            print(f"swarm record: {writer.stats.line()} in {dt:.1f} s -> {out}", flush=True)
     except OSError as err:
         rc = 1
         kept = writer.message_count if writer is not None else 0

@@ -53,7 +53,12 @@ from agents.launch.plan import (  # noqa: E402
     free_udp_base,
     vehicle_tick_hz,
 )
-from agents.launch.supervisor import Child, stop_all, swarm_argv  # noqa: E402
+from agents.launch.supervisor import (  # noqa: E402
+    RECORDER_STOP_TIMEOUT_S,
+    Child,
+    stop_all,
+    swarm_argv,
+)
 
 #: Kinds the bus sends reliably (swarm.bus.RELIABLE_KINDS): their seq must have no gaps.
 RELIABLE_KINDS = ("uwb", "pose", "cmd")
@@ -587,7 +592,10 @@ class Swarm:
                 with contextlib.suppress(OSError, ValueError):
                     assert child.proc is not None and child.proc.stdin is not None
                     child.proc.stdin.close()
-            codes.update(stop_all([self.children[n] for n in names], timeout_s=8.0))
+            # the recorder gets what swarm up gives it (it drains, then writes its summary)
+            codes.update(stop_all([self.children[n] for n in names],
+                                  timeout_s=RECORDER_STOP_TIMEOUT_S if "recorder" in groups
+                                  else 8.0))
             if "observer" in groups and isinstance(self.obs, LocalObserver):
                 self.obs.close()
         for child in self.old:
