@@ -362,7 +362,9 @@ class Recorder:
         return self._writer.write_batch(items())
 
     def run(self) -> None:
-        """Record until :attr:`stop` is set; then drain and return (finish is the caller's).
+        """Record until :attr:`stop` is set; then drain and return, still subscribed
+        (finishing the file, then :meth:`unsubscribe`, are the caller's: zenoh's teardown
+        can block, and the file must not wait for it).
 
         Raises OSError from the file (disk full) at once.
         """
@@ -376,7 +378,6 @@ class Recorder:
                 last_flush = now
             if n == 0:
                 self.stop.wait(0.002)  # idle: poll the deque at 500 Hz
-        self.unsubscribe()
         self.drain()
 
 
@@ -449,15 +450,19 @@ def main(argv: Sequence[str] | None = None) -> int:
             settle_heap()
             try:
                 recorder.run()
+                # The file is complete before zenoh's teardown (undeclaring, closing the
+                # session) begins: that can block for seconds (close: about 10 s, then
+                # "close operation timed out", eclipse-zenoh/zenoh #2675, #2012), and a
+                # supervisor that loses patience first must not leave the recording
+                # without its summary (CI, 2026-12-24: test_netns, then
+                # test_sigkill_agent_...: no footer, the recorder killed at stop).
+                # Samples that arrive meanwhile came after the stop: not recorded.
+                writer.finish()
+                dt = time.monotonic() - t0
+                print(f"swarm record: {writer.stats.line()} in {dt:.1f} s -> {out}",
+                      flush=True)
             finally:
                 recorder.unsubscribe()
-            # The file is complete before the session closes: zenoh's close can block for
-            # seconds (about 10 s, then "close operation timed out": eclipse-zenoh/zenoh
-            # #2675, #2012), and a supervisor that loses patience first must not leave the
-            # recording without its summary (test_netns in CI, 2026-12-24: no footer).
-            writer.finish()
-            dt = time.monotonic() - t0
-            print(f"swarm record: {writer.stats.line()} in {dt:.1f} s -> {out}", flush=True)
     except OSError as err:
         rc = 1
         kept = writer.message_count if writer is not None else 0
