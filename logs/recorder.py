@@ -38,15 +38,13 @@ import json
 import logging
 import os
 import platform
-import signal
 import socket
 import sys
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import FrameType
 from typing import TYPE_CHECKING, Any, BinaryIO, Final
 
 import msgspec
@@ -55,7 +53,7 @@ from logs import foxglove as fg
 from logs._mcapio import McapFormatError, McapWriter, scan
 from swarm import keys as _keys
 from swarm import messages as _msgs
-from swarm.process import settle_heap
+from swarm.process import catch_stop_signals, settle_heap
 
 if TYPE_CHECKING:
     from swarm.config import Scenario
@@ -430,7 +428,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     t0 = time.monotonic()
     recorder: Recorder | None = None
     writer: RecordingWriter | None = None
-    previous: dict[int, Any] = {}
+    restore: Callable[[], None] | None = None  # puts the signal handlers back
     try:
         writer = RecordingWriter(stream, scenario=scenario, swarm=swarm,
                                  derive=not args.no_foxglove,
@@ -438,13 +436,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         writer.flush()
         with _bus.Bus.open(opts) as bus:
             recorder = Recorder(bus, swarm, writer, flush_interval_s=args.flush_interval)
-
-            def on_signal(signum: int, _frame: FrameType | None) -> None:
-                assert recorder is not None
-                recorder.stop.set()
-
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                previous[sig] = signal.signal(sig, on_signal)
+            restore = catch_stop_signals(recorder.stop)
             recorder.start()
             print(f"ready: recording {_keys.swarm_glob(swarm)} to {out}", flush=True)
             settle_heap()
@@ -475,8 +467,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         rc = 1
         print(f"swarm record: {err}", file=sys.stderr)
     finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        if restore is not None:
+            restore()
         with contextlib.suppress(OSError):
             stream.close()
     return rc

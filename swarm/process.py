@@ -8,10 +8,12 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import faulthandler
 import gc
 import logging
 import math
 import os
+import queue
 import signal
 import sys
 import threading
@@ -19,8 +21,9 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 __all__ = [
-    "add_log_options", "catch_stop_signals", "cpu_seconds", "settle_heap", "setup_logging",
-    "stop_event_on_signals", "stop_on_signals",
+    "STACKS_SIGNAL", "add_log_options", "catch_stop_signals", "cpu_seconds",
+    "set_from_signal", "settle_heap", "setup_logging", "stop_event_on_signals",
+    "stop_on_signals",
 ]
 
 _LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
@@ -52,6 +55,68 @@ def setup_logging(ns: argparse.Namespace | bool, *, tag: str = "") -> None:
                         stream=sys.stderr)
 
 
+#: The signal on which a fovswarm process writes every thread's Python stack to stderr (its
+#: log): what a supervisor sends one that does not stop in time, before SIGKILL.
+STACKS_SIGNAL = signal.SIGUSR1
+
+# Events that a signal handler asked to set, and the one thread that sets them.
+_to_set: queue.SimpleQueue[threading.Event] = queue.SimpleQueue()
+_setter_lock = threading.Lock()
+_setter: threading.Thread | None = None
+
+
+def _run_setter() -> None:
+    while True:
+        _to_set.get().set()
+
+
+def _start_setter() -> None:
+    """Start the thread of :func:`set_from_signal` (from ordinary code, once)."""
+    global _setter
+    with _setter_lock:
+        if _setter is None or not _setter.is_alive():
+            _setter = threading.Thread(target=_run_setter, name="set-from-signal", daemon=True)
+            _setter.start()
+
+
+def set_from_signal(event: threading.Event) -> None:
+    """Set ``event`` from a signal handler; it is set a moment later, by another thread.
+
+    A Python signal handler runs in the main thread between two bytecodes, which may be
+    inside ``event.wait()`` with the event's lock taken; that lock is not reentrant, so
+    ``event.set()`` in the handler would wait for itself for ever (a daemon then hangs at
+    SIGINT until it is killed: seen as recordings without their summary).
+    ``SimpleQueue.put`` is reentrant (Python documents it safe in a signal handler), and
+    the setter thread takes the lock as ordinary code. Call :func:`catch_stop_signals`
+    (or :func:`_start_setter`) before the first signal can come.
+    """
+    _to_set.put(event)
+
+
+def catch_stop_signals(stop: threading.Event,
+                       on_signal: Callable[[int, Any], None] | None = None) -> Callable[[], None]:
+    """Set ``stop`` (or call ``on_signal(signum, frame)``) on SIGINT or SIGTERM; return
+    the function that puts the previous handlers back.
+
+    ``stop`` is set through :func:`set_from_signal`; an ``on_signal`` of the caller's
+    must not take locks either (use :func:`set_from_signal` there too). From then on
+    :data:`STACKS_SIGNAL` dumps the threads' stacks to stderr (that stays after
+    ``restore``: it is a diagnosis, and faulthandler writes it from C, whatever the
+    main thread is stuck in).
+    """
+    _start_setter()
+    with contextlib.suppress(ValueError, OSError, AttributeError):  # no usable stderr
+        faulthandler.register(STACKS_SIGNAL, all_threads=True)
+    handler = on_signal if on_signal is not None else (lambda *_: set_from_signal(stop))
+    previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def restore() -> None:
+        for s, old in previous.items():
+            signal.signal(s, old)
+
+    return restore
+
+
 @contextlib.contextmanager
 def stop_on_signals(stop: threading.Event | None = None) -> Iterator[threading.Event]:
     """Set ``stop`` (a new Event if None) on SIGINT or SIGTERM while the block runs.
@@ -68,26 +133,11 @@ def stop_on_signals(stop: threading.Event | None = None) -> Iterator[threading.E
         restore()
 
 
-def catch_stop_signals(stop: threading.Event,
-                       on_signal: Callable[[int, Any], None] | None = None) -> Callable[[], None]:
-    """Set ``stop`` (or call ``on_signal(signum, frame)``) on SIGINT or SIGTERM; return
-    the function that puts the previous handlers back."""
-    handler = on_signal if on_signal is not None else (lambda *_: stop.set())
-    previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
-
-    def restore() -> None:
-        for s, old in previous.items():
-            signal.signal(s, old)
-
-    return restore
-
-
 def stop_event_on_signals() -> threading.Event:
     """A process entry point's stop: an Event set on SIGINT or SIGTERM, for the rest of
     the process's life (use :func:`stop_on_signals` where the handlers must come back)."""
     event = threading.Event()
-    for s in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(s, lambda *_: event.set())
+    catch_stop_signals(event)
     return event
 
 

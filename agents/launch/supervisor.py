@@ -27,13 +27,15 @@ from pathlib import Path
 from typing import IO, Any, Final
 
 from swarm.errors import SwarmError
-from swarm.process import catch_stop_signals
+from swarm.process import STACKS_SIGNAL, catch_stop_signals, set_from_signal
 
 __all__ = ["Child", "ChildError", "Proc", "StopSignals", "Supervisor", "on_cpus", "ready_word",
            "stop_all", "swarm_argv"]
 
 #: Poll period of the bounded waits below, s (a wait on a condition, never a fixed delay).
 _POLL_S = 0.05
+#: How long a child gets to write its stacks before SIGKILL, s.
+_STACKS_WAIT_S = 0.3
 #: How long children get to exit after SIGINT before SIGKILL, s.
 STOP_TIMEOUT_S: Final[float] = 8.0
 RECORDER_STOP_TIMEOUT_S: Final[float] = 30.0
@@ -168,6 +170,21 @@ class Child:
         with contextlib.suppress(ProcessLookupError, PermissionError):
             os.killpg(self.proc.pid, sig)
 
+    def dump_stacks(self, why: str) -> None:
+        """Have a fovswarm Python child write its threads' stacks into its log
+        (:data:`swarm.process.STACKS_SIGNAL`), under a line that says ``why``; the caller
+        kills it next. Other programs (PX4, ArduCopter SITL) are left alone."""
+        if not self.running() or not self.argv or self.argv[0] != sys.executable:
+            return
+        assert self.proc is not None
+        if self._log is not None:
+            self._log.write(f"# {why}: its threads' stacks follow, then SIGKILL\n".encode())
+            self._log.flush()
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.kill(self.proc.pid, STACKS_SIGNAL)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            self.proc.wait(timeout=_STACKS_WAIT_S)  # the dump is written from C at once
+
     def close(self) -> None:
         if self._log is not None:
             self._log.close()
@@ -192,6 +209,7 @@ def stop_all(children: Iterable[Child], *, timeout_s: float = 5.0,
         try:
             child.proc.wait(timeout=remaining)
         except subprocess.TimeoutExpired:
+            child.dump_stacks(f"did not stop within {timeout_s:g} s of {signal.Signals(sig).name}")
             child.signal_group(signal.SIGKILL)
             with contextlib.suppress(subprocess.TimeoutExpired):
                 child.proc.wait(timeout=5.0)
@@ -249,16 +267,17 @@ class StopSignals:
             self._restore = None
 
     def is_set(self) -> bool:
-        return self.event.is_set()
+        # count first: the event is set a moment after the signal (set_from_signal)
+        return self.count > 0 or self.event.is_set()
 
     def check(self) -> None:
         """KeyboardInterrupt if a signal came (a wait's way out)."""
-        if self.event.is_set():
+        if self.is_set():
             raise KeyboardInterrupt
 
     def _on_signal(self, _signum: int, _frame: Any) -> None:
         self.count += 1
-        self.event.set()
+        set_from_signal(self.event)
         if self.armed and threading.current_thread() is threading.main_thread():
             self.armed = False
             # Break out of whichever wait we are in; the finally blocks land and stop.

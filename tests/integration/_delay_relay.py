@@ -25,13 +25,13 @@ import argparse
 import asyncio
 import contextlib
 import json
-import signal
 import socket
 import sys
 import threading
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
-from typing import Any
+
+from swarm.process import stop_event_on_signals
 
 #: Chunks queued per direction before the reader waits for the writer (x 64 KiB at most).
 MAX_QUEUED = 256
@@ -222,13 +222,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = p.parse_args(argv)
     if not args.delay_ms >= 0:
         p.error(f"--delay-ms: must be >= 0, got {args.delay_ms}")
-    stop = threading.Event()
-
-    def _on_signal(signum: int, frame: Any) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGINT, _on_signal)
-    signal.signal(signal.SIGTERM, _on_signal)
+    stop = stop_event_on_signals()
     try:
         relay = DelayRelay(args.listen, args.to, args.delay_ms / 1e3).start()
     except RuntimeError as err:

@@ -59,6 +59,7 @@ from agents.launch.supervisor import (  # noqa: E402
     stop_all,
     swarm_argv,
 )
+from swarm.process import stop_event_on_signals  # noqa: E402
 
 #: Kinds the bus sends reliably (swarm.bus.RELIABLE_KINDS): their seq must have no gaps.
 RELIABLE_KINDS = ("uwb", "pose", "cmd")
@@ -237,9 +238,7 @@ def observe_main(argv: Sequence[str] | None = None) -> int:
             sys.stdout.write(line + "\n")
             sys.stdout.flush()
 
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_event_on_signals()
     with busmod.Bus.open(busmod.options_from_args(ns)) as bus:
         bus.subscribe_raw(keys.swarm_glob(ns.swarm), lambda k, pl: emit(
             {"t": time.monotonic_ns(), "k": k, "p": bytes(pl).decode(errors="replace")}))

@@ -217,6 +217,42 @@ def test_a_child_on_one_cpu_runs_all_its_threads_there(tmp_path) -> None:
         assert ("not pinned to CPU 4096" in child.log_text()) == (name == "refused")
 
 
+_STUCK = """import threading
+from swarm.process import stop_event_on_signals
+stop = stop_event_on_signals()
+def stuck_in_teardown():
+    threading.Event().wait()  # a stop that never returns (what a hung teardown looks like)
+print("ready", flush=True)
+stop.wait()
+stuck_in_teardown()
+"""
+
+
+def test_a_child_that_does_not_stop_in_time_leaves_its_stacks_in_its_log(tmp_path) -> None:
+    """stop_all: SIGINT, the bound, then the child's threads' stacks into its log (so a
+    hang at stop can be read afterwards, as in CI), then SIGKILL. A child that stops in
+    time is not asked for its stacks."""
+    import sys
+
+    from agents.launch.supervisor import Child, ready_word, stop_all
+
+    stuck = Child("stuck", [sys.executable, "-c", _STUCK], tmp_path / "stuck.log").start()
+    fine = Child("fine", [sys.executable, "-c", _STUCK.replace("stuck_in_teardown()\n", "")],
+                 tmp_path / "fine.log").start()
+    try:
+        for child in (stuck, fine):
+            child.wait_line(ready_word, 20)
+        codes = stop_all([stuck, fine], timeout_s=2.0)
+    finally:
+        stop_all([stuck, fine], timeout_s=0)
+    assert codes == {"stuck": -9, "fine": 0}
+    log = stuck.log_text()
+    assert "# did not stop within 2 s of SIGINT: its threads' stacks follow, then SIGKILL" in log
+    assert "in stuck_in_teardown" in log
+    assert "Thread 0x" in log and "(most recent call first)" in log
+    assert "stacks" not in fine.log_text()
+
+
 def test_pack_2_puts_two_bridges_in_each_host_with_a_link_per_id(tmp_path) -> None:
     argvs = _bridge_argvs("paper", tmp_path, pack=2)
     one = _bridge_argvs("paper", tmp_path)
