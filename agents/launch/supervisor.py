@@ -100,6 +100,8 @@ class Child:
         self.proc: subprocess.Popen[bytes] | None = None
         self._log: IO[bytes] | None = None
         self.started_mono_s = 0.0
+        #: why :func:`stop_all` killed it ("did not stop within 8 s of SIGINT, killed"), or None
+        self.stuck_at_stop: str | None = None
 
     def start(self) -> Child:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
@@ -174,9 +176,13 @@ class Child:
         """Have a fovswarm Python child write its threads' stacks into its log
         (:data:`swarm.process.STACKS_SIGNAL`), under a line that says ``why``; the caller
         kills it next. Other programs (PX4, ArduCopter SITL) are left alone."""
-        if not self.running() or not self.argv or self.argv[0] != sys.executable:
+        if not self.running():
+            return
+        if not self.argv or self.argv[0] != sys.executable:
+            self.stuck_at_stop = f"{why}, killed"
             return
         assert self.proc is not None
+        self.stuck_at_stop = f"{why}, killed (its threads' stacks are in its log)"
         if self._log is not None:
             self._log.write(f"# {why}: its threads' stacks follow, then SIGKILL\n".encode())
             self._log.flush()
@@ -194,7 +200,8 @@ class Child:
 def stop_all(children: Iterable[Child], *, timeout_s: float = 5.0,
              sig: int = signal.SIGINT) -> dict[str, int | None]:
     """Send ``sig`` to every running child's process group, wait up to ``timeout_s`` for
-    all of them, then SIGKILL the groups of those still running (and reap them).
+    all of them, then SIGKILL the groups of those still running (and reap them), each
+    after its threads' stacks went into its log (:meth:`Child.dump_stacks`).
 
     Returns name -> exit code (negative: killed by that signal)."""
     children = list(children)
@@ -427,5 +434,6 @@ class Supervisor:
                 if any(f.startswith(f"{name} ") for f in failures):
                     continue  # already reported (e.g. it died during start-up)
                 if rc not in (0, None, -signal.SIGINT, 130, -sig):
-                    failures.append(f"{name} exited with code {rc} "
-                                    f"(log {self.logs_dir / (name + '.log')})")
+                    log = self.logs_dir / (name + ".log")
+                    stuck = next((c.stuck_at_stop for c in children if c.name == name), None)
+                    failures.append(f"{name} {stuck or f'exited with code {rc}'} (log {log})")

@@ -250,7 +250,29 @@ def test_a_child_that_does_not_stop_in_time_leaves_its_stacks_in_its_log(tmp_pat
     assert "# did not stop within 2 s of SIGINT: its threads' stacks follow, then SIGKILL" in log
     assert "in stuck_in_teardown" in log
     assert "Thread 0x" in log and "(most recent call first)" in log
-    assert "stacks" not in fine.log_text()
+    assert "stacks" not in fine.log_text() and fine.stuck_at_stop is None
+    assert stuck.stuck_at_stop == ("did not stop within 2 s of SIGINT, killed (its threads' "
+                                   "stacks are in its log)")
+
+
+def test_swarm_up_names_a_process_it_had_to_kill_at_stop(tmp_path, monkeypatch) -> None:
+    import sys
+
+    from agents.launch import supervisor as sup
+
+    monkeypatch.setattr(sup, "STOP_TIMEOUT_S", 1.0)
+    child = sup.Child("agent-uav1", [sys.executable, "-c", _STUCK],
+                      tmp_path / "agent-uav1.log").start()
+    s = sup.Supervisor(tmp_path)
+    s.procs.append(sup.Proc(child, "agent"))
+    failures: list[str] = []
+    try:
+        child.wait_line(sup.ready_word, 20)
+        s.stop_everything(failures)
+    finally:
+        sup.stop_all([child], timeout_s=0)
+    assert failures == [f"agent-uav1 did not stop within 1 s of SIGINT, killed (its threads' "
+                        f"stacks are in its log) (log {tmp_path / 'agent-uav1.log'})"]
 
 
 def test_pack_2_puts_two_bridges_in_each_host_with_a_link_per_id(tmp_path) -> None:
