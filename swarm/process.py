@@ -84,11 +84,11 @@ def set_from_signal(event: threading.Event) -> None:
 
     A Python signal handler runs in the main thread between two bytecodes, which may be
     inside ``event.wait()`` with the event's lock taken; that lock is not reentrant, so
-    ``event.set()`` in the handler would wait for itself for ever (a daemon then hangs at
-    SIGINT until it is killed: seen as recordings without their summary).
-    ``SimpleQueue.put`` is reentrant (Python documents it safe in a signal handler), and
-    the setter thread takes the lock as ordinary code. Call :func:`catch_stop_signals`
-    (or :func:`_start_setter`) before the first signal can come.
+    ``event.set()`` in the handler would wait for itself for ever (the daemon then hangs
+    at SIGINT until it is killed). ``SimpleQueue.put`` is reentrant (Python documents it
+    safe in a signal handler), and the setter thread takes the lock as ordinary code.
+    The thread is started by :func:`catch_stop_signals`, which every handler that calls
+    this is installed with.
     """
     _to_set.put(event)
 
