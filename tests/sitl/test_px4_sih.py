@@ -188,7 +188,10 @@ def _kill_the_bridge_in_flight(tmp: Path) -> None:
         assert held and held[0][0] < 5.0, after[:10]
         assert "Failsafe activated" in (run / "logs" / "sitl-uav2.log").read_text()
         # and it holds there: its true position (the simulated tag from SIH's ground
-        # truth) at rest from 4 s after the kill for 8 s
+        # truth) stays put from 4 s after the kill for 8 s. PX4's hold wanders with its
+        # EKF's estimate: in a CI run (2026-12-24) 0.68 m end to end, 0.48 m from the
+        # window's mean, and the copters that their agents held (zero velocity) wandered
+        # 0.22-0.63 m too; a copter flying off on its own covers metres
         from logs._mcapio import open_recording
         from logs.report import load_flight
 
@@ -200,7 +203,8 @@ def _kill_the_bridge_in_flight(tmp: Path) -> None:
         pos = poses.values[sel]
         assert len(pos) > 100, len(pos)
         drift_m = float(np.hypot(*(pos[-1] - pos[0])))
-        assert drift_m < 0.5, drift_m
+        spread_m = float(np.hypot(*(pos[:, :2] - pos[:, :2].mean(axis=0)).T).max())
+        assert drift_m < 1.0 and spread_m < 1.0, (drift_m, spread_m)
     finally:
         no_process_left(run)
 
