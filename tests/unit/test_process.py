@@ -42,7 +42,7 @@ def test_settle_heap_collects_start_up_garbage_freezes_the_rest_and_later_cycles
 # The signal comes while the main thread holds the stop Event's lock, as it does for a few
 # bytecodes of every ``stop.wait(t)`` (``_cond`` is CPython's Event internals, used only
 # to put the signal in that window for sure): ``stop.set()`` in the handler waited for
-# itself for ever there (daemons hung at SIGINT: recordings left without their summary).
+# itself for ever there (the daemon hung at SIGINT until it was killed).
 _STOP_CHILD = r"""
 import signal, sys
 import swarm.process as sp
