@@ -430,10 +430,10 @@ class Supervisor:
             timeout_s = RECORDER_STOP_TIMEOUT_S if groups == ("recorder",) else STOP_TIMEOUT_S
             sig = signal.SIGTERM if groups == ("sitl",) else signal.SIGINT
             codes = stop_all(children, timeout_s=timeout_s, sig=sig)
-            for name, rc in codes.items():
+            for child in children:
+                name, rc = child.name, codes[child.name]
                 if any(f.startswith(f"{name} ") for f in failures):
                     continue  # already reported (e.g. it died during start-up)
                 if rc not in (0, None, -signal.SIGINT, 130, -sig):
-                    log = self.logs_dir / (name + ".log")
-                    stuck = next((c.stuck_at_stop for c in children if c.name == name), None)
-                    failures.append(f"{name} {stuck or f'exited with code {rc}'} (log {log})")
+                    what = child.stuck_at_stop or f"exited with code {rc}"
+                    failures.append(f"{name} {what} (log {self.logs_dir / (name + '.log')})")

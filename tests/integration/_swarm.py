@@ -55,6 +55,7 @@ from agents.launch.plan import (  # noqa: E402
 )
 from agents.launch.supervisor import (  # noqa: E402
     RECORDER_STOP_TIMEOUT_S,
+    STOP_TIMEOUT_S,
     Child,
     stop_all,
     swarm_argv,
@@ -594,7 +595,7 @@ class Swarm:
             # the recorder gets what swarm up gives it (it drains, then writes its summary)
             codes.update(stop_all([self.children[n] for n in names],
                                   timeout_s=RECORDER_STOP_TIMEOUT_S if "recorder" in groups
-                                  else 8.0))
+                                  else STOP_TIMEOUT_S))
             if "observer" in groups and isinstance(self.obs, LocalObserver):
                 self.obs.close()
         for child in self.old:

@@ -203,7 +203,7 @@ def _kill_the_bridge_in_flight(tmp: Path) -> None:
         pos = poses.values[sel]
         assert len(pos) > 100, len(pos)
         drift_m = float(np.hypot(*(pos[-1] - pos[0])))
-        spread_m = float(np.hypot(*(pos[:, :2] - pos[:, :2].mean(axis=0)).T).max())
+        spread_m = float(np.hypot(*(pos - pos.mean(axis=0)).T).max())
         assert drift_m < 1.0 and spread_m < 1.0, (drift_m, spread_m)
     finally:
         no_process_left(run)
