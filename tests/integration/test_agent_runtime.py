@@ -137,6 +137,8 @@ def test_two_runtimes_in_one_process_and_closing_one_leaves_the_other(
         assert not rt["uav4"].running and rt["uav3"].running
         if host is not None:  # uav4's own publishers, subscriptions and token are gone
             assert not host.closed and 0 < len(host._entities) < n_entities
+        # close() has put the final command; its delivery to the ground is still on the way
+        seen.wait("uav4's final command", lambda: seen.cmds["uav4"][-1].reason == "shutdown")
         with seen.cond:
             final = seen.cmds["uav4"][-1]
             n_uav4 = len(seen.cmds["uav4"])
