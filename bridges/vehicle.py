@@ -1003,6 +1003,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             from swarm.bus import Bus, options_from_args
 
             bus = Bus.open(options_from_args(args))
+            # The tags' samples must all reach the recorder: the first ones, put while
+            # gossip moves the route from the brokering peer to a direct link, could be
+            # lost (a CI run's recording missed uav4's uwb seq 7 of the first 8).
+            if not bus.wait_settled(quiet_s=0.3, timeout_s=3.0):
+                log.warning("zenoh links still changing after 3 s; publishing anyway")
             uwb_sink = UwbPublisher(bus, scenario)
 
         try:

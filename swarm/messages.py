@@ -307,6 +307,11 @@ _DECODERS: Final[dict[type, msgspec.json.Decoder[Any]]] = {
 _M = TypeVar("_M", bound=msgspec.Struct)
 
 
+def _none_fields(msg: msgspec.Struct) -> int:
+    """How many of ``msg``'s own fields are None (each one a legitimate ``null``)."""
+    return sum(1 for name in msg.__struct_fields__ if getattr(msg, name) is None)
+
+
 def _first_non_finite(value: Any, path: str) -> tuple[str, Any] | None:
     """Path and value of the first non-finite float in ``value`` (nested), else None."""
     if not isinstance(value, (float, int, str, bool, msgspec.Struct, tuple, list, dict)):
@@ -417,9 +422,10 @@ def encode(msg: msgspec.Struct) -> bytes:
         data = _ENCODER.encode(msg)
     except (TypeError, ValueError, OverflowError) as err:
         raise MessageError(cls.__name__, "", f"cannot encode: {err}") from err
-    # msgspec writes NaN/inf as null: only then look for the offending float (the walk
-    # costs more than the encode), so the usual message pays nothing for the check.
-    if b"null" in data:
+    # msgspec writes NaN/inf as null: only when there are more nulls than the top-level
+    # fields that are None look for the offending float (the walk costs more than the
+    # encode), so the usual message, optional fields unset or not, pays nothing for it.
+    if b"null" in data and data.count(b"null") > _none_fields(msg):
         found = _first_non_finite(msg, "")
         if found is not None:
             path, value = found

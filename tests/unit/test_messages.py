@@ -345,6 +345,14 @@ def test_encode_refuses_non_finite_with_path() -> None:
     # An Optional float must not silently become null (= "not reported").
     with pytest.raises(MessageError, match=r"^VehicleState\.yaw_rad: .*NaN"):
         encode(msgspec.structs.replace(_state(), yaw_rad=math.nan))
+    # Beside fields that are None (legitimate nulls), a NaN is still found: the walk runs
+    # whenever there are more nulls than None fields.
+    unset = _cmd(ref_t0_ns=None, state_seq=None, vel_mps=(0.0, math.nan, 0.0))
+    with pytest.raises(MessageError, match=r"^VelocityCmd\.vel_mps\[1\]: .*NaN"):
+        encode(unset)
+    # ...and the None fields alone encode as nulls that decode back to None.
+    fine = _cmd(ref_t0_ns=None, state_seq=None)
+    assert decode(VelocityCmd, encode(fine)) == fine
 
 
 def test_encode_refuses_what_receivers_would_refuse() -> None:
