@@ -45,9 +45,29 @@ def test_bench_bus_delivers_every_sample_and_prints_one_object_per_case() -> Non
                    timeout_s=10.0)
 
 
+def test_bench_bus_local_consumer_gets_every_sample_in_the_publishers_session() -> None:
+    """``--consumer local``: the publisher's own session consumes the samples too, and
+    both consumers (there and in the subscriber process) get every one of the window."""
+    before = _bench_procs()
+    run = _bench("--bursts", "1", "--express", "on", "--subscribe", "exact", "--consumer",
+                 "remote,local", "--rate", "400", "--keys", "4", "--duration", "0.5", "--json")
+    assert run.returncode == 0, run.stderr[-2000:]
+    cases = [json.loads(line) for line in run.stdout.splitlines() if line.startswith("{")]
+    assert [c["consumer"] for c in cases] == ["remote", "local"]
+    remote, local = cases
+    assert remote["delivered_local"] is None
+    for c in cases:
+        assert abs(c["delivered"] - 200) <= 1, c
+    assert abs(local["delivered_local"] - 200) <= 1, local
+    wait_none_left(lambda: sorted(_bench_procs() - before), "swarm bench bus processes",
+                   timeout_s=10.0)
+
+
 def test_bench_bus_refuses_a_bad_list_naming_the_flag() -> None:
     run = _bench("--express", "maybe", timeout_s=30.0)
     assert run.returncode == 2
     assert "--express" in run.stderr and "'maybe'" in run.stderr
     run = _bench("--bursts", "0", timeout_s=30.0)
     assert run.returncode == 2 and "--bursts" in run.stderr
+    run = _bench("--consumer", "inside", timeout_s=30.0)
+    assert run.returncode == 2 and "--consumer" in run.stderr and "'inside'" in run.stderr
