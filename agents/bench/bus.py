@@ -16,10 +16,10 @@ publisher puts valid ``Uwb`` samples on ``--keys`` keys (``swarm/bench/<id>/uwb`
   one on ``swarm/bench/*/uwb`` (as the recorder subscribes).
 - ``consumer``: ``remote`` (default) is the subscriber process alone; ``local`` adds a
   second consumer in the publisher's own session, subscribed and decoding the same way
-  (as a host's agent takes the pose of a neighbour in the same host, or a combined host's
-  bridge its agent's cmd). The publisher's extra CPU per sample is what a consumer in
-  the same session costs, against the subscriber's (and its share of the router's) for
-  one in another process; its own deliveries are ``delivered_local``.
+  (as an agent host's agent takes the pose of a neighbour in the same host). The
+  publisher's extra CPU per sample is what a consumer in the same session costs, against
+  the subscriber's (and its share of the router's) for one in another process; the local
+  consumer's deliveries are ``delivered_local`` (None with ``remote``).
 
 Per case it prints the CPU time per delivered sample of each process (µs of CPU per
 sample, from ``/proc/<pid>/stat`` over the measuring window), the share delivered, and
