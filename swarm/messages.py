@@ -308,7 +308,10 @@ _M = TypeVar("_M", bound=msgspec.Struct)
 
 
 def _none_fields(msg: msgspec.Struct) -> int:
-    """How many of ``msg``'s own fields are None (each one a legitimate ``null``)."""
+    """How many of ``msg``'s own fields are None (each one a legitimate ``null``); 0 for
+    a struct that omits defaults, whose None fields may not be in the JSON at all."""
+    if msg.__struct_config__.omit_defaults:
+        return 0
     return sum(1 for name in msg.__struct_fields__ if getattr(msg, name) is None)
 
 
