@@ -1003,11 +1003,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             from swarm.bus import Bus, options_from_args
 
             bus = Bus.open(options_from_args(args))
-            # The tags' samples must all reach the recorder: the first ones, put while
-            # gossip moves the route from the brokering peer to a direct link, could be
-            # lost (a CI run's recording missed uav4's uwb seq 7 of the first 8).
-            if not bus.wait_settled(quiet_s=0.3, timeout_s=3.0):
-                log.warning("zenoh links still changing after 3 s; publishing anyway")
             uwb_sink = UwbPublisher(bus, scenario)
 
         try:
@@ -1023,6 +1018,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                     for v, port in zip(fleet.vehicles, fleet.ports, strict=True)]
             print(json.dumps({"vehicles": info, "autopilot": args.autopilot}), flush=True)
 
+        # The tags' samples must all reach the recorder: the first ones, put while gossip
+        # moves the route from the brokering peer to a direct link, could be lost (a CI
+        # run's recording missed uav4's uwb seq 7 of the first 8). Waited for after the
+        # MAVLink ports are bound, so that the launcher's free ports stay ours.
+        if bus is not None and not bus.wait_settled(quiet_s=0.3, timeout_s=3.0):
+            log.warning("zenoh links still changing after 3 s; publishing anyway")
         # before the run: its one collection is then not spent on the simulation's clock
         settle_heap()
         try:

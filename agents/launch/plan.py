@@ -199,11 +199,34 @@ def free_tcp_port() -> int:
         return int(sock.getsockname()[1])
 
 
+#: where free_udp_base looks for its ports (and, if the kernel's ephemeral range leaves
+#: no room below it, up to FREE_UDP_HIGH)
+FREE_UDP_LOW: Final[int] = 20000
+FREE_UDP_HIGH: Final[int] = 60000
+
+
+def _ephemeral_low(path: str = "/proc/sys/net/ipv4/ip_local_port_range") -> int | None:
+    """The first port of the kernel's ephemeral range (None where it cannot be read)."""
+    try:
+        with open(path, encoding="ascii") as f:
+            return int(f.read().split()[0])
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 def free_udp_base(n: int, *, spacing: int = 10, tries: int = 200) -> int:
-    """A base port P such that UDP P + spacing*k (k < n) are all free on 127.0.0.1 now."""
+    """A base port P such that UDP P + spacing*k (k < n) are all free on 127.0.0.1 now.
+
+    Below the kernel's ephemeral range where it leaves room: any socket that connects
+    takes an ephemeral port at any time, and one taking a vehicle's port between this
+    check and the vehicles' bind failed a CI run (``cannot bind UDP 127.0.0.1:35900``)."""
     rng = random.Random()
+    top = FREE_UDP_HIGH
+    low = _ephemeral_low()
+    if low is not None and low - spacing * n > FREE_UDP_LOW + spacing * n:
+        top = low
     for _ in range(tries):
-        base = rng.randrange(20000, 60000 - spacing * n)
+        base = rng.randrange(FREE_UDP_LOW, top - spacing * n)
         socks: list[socket.socket] = []
         try:
             for k in range(n):

@@ -396,3 +396,28 @@ def test_scale_bench_counts_loss_on_the_must_not_lose_keys_only() -> None:
     assert loss_totals({}) == (0, 0)
     assert split_loss(loss) == ({"swarm/s/uav1/cmd": 2, "swarm/s/uav2/uwb": 1},
                                 {"swarm/s/uav1/state": 7, "swarm/s/uav1/status": 5})
+
+
+def test_free_udp_base_stays_below_the_ephemeral_range(tmp_path) -> None:
+    """The vehicles' ports come from below the kernel's ephemeral range, where no
+    connecting socket takes one between the check and the bind; every one is free."""
+    import socket
+
+    from agents.launch.plan import _ephemeral_low, free_udp_base
+
+    ranges = tmp_path / "ip_local_port_range"
+    ranges.write_text("40000\t60999\n")
+    assert _ephemeral_low(str(ranges)) == 40000
+    ranges.write_text("garbage\n")
+    assert _ephemeral_low(str(ranges)) is None
+    assert _ephemeral_low(str(tmp_path / "absent")) is None
+
+    low = _ephemeral_low()
+    for _ in range(20):
+        base = free_udp_base(16)
+        ports = [base + 10 * k for k in range(16)]
+        if low is not None:
+            assert ports[-1] < low, (ports, low)
+        for port in ports:
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+                s.bind(("127.0.0.1", port))
