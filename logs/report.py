@@ -1,10 +1,11 @@
 """``swarm report FILE [--out DIR] [--json]``: figures and a verdict from a recording.
 
 Every recording (live, replayed or :func:`logs.recorder.write_simulation`) is judged the
-same way, from its ``pose`` messages on the recorder's clock (log_time):
+same way, from its ``pose`` messages on the recorder's clock (log_time), each at the
+moment it describes (:func:`sample_times_ns`):
 
 - **Margins** are recomputed with :func:`swarm.fov.margins_m` at every pose sample of
-  the sensing agent i of each edge i→j, with the latest pose of j at that time and the
+  the sensing agent i of each edge i→j, with the latest pose of j at that moment and the
   sector assigned at t₀ (``scenario.edge_sectors()``), turned by i's latest yaw: that
   of its ``state`` (the autopilot's heading, the one i's sectors turn with, ~50 Hz)
   when the recording has any with a yaw, else of its ``status`` (5 Hz: while a copter
@@ -145,6 +146,7 @@ def load_flight(rec: Recording, scenario: Scenario | None = None) -> FlightData:
     chans, log_chan, invalid = _typed_channels(rec)
     pose_t: dict[str, list[int]] = {}
     pose_p: dict[str, list[tuple[float, float]]] = {}
+    pose_valid: dict[str, list[int]] = {}
     cmd_t: dict[str, list[int]] = {}
     cmd_v: dict[str, list[tuple[float, float]]] = {}
     cmd_meta: dict[str, list[tuple[int, str, str, int, int]]] = {}
@@ -182,6 +184,7 @@ def load_flight(rec: Recording, scenario: Scenario | None = None) -> FlightData:
             uwb_log.setdefault(agent, {})[msg.t_ns] = log_ns
         elif kind == "pose":
             pose_t.setdefault(agent, []).append(log_ns)
+            pose_valid.setdefault(agent, []).append(msg.t_ns)
             pose_p.setdefault(agent, []).append((msg.pos_m[0], msg.pos_m[1]))
             pose_sent.setdefault(agent, {})[msg.src_t_ns] = msg.t_ns
         elif kind == "cmd":
@@ -203,9 +206,15 @@ def load_flight(rec: Recording, scenario: Scenario | None = None) -> FlightData:
         return Series(np.asarray(t.get(a, []), dtype=np.int64),
                       np.asarray(v.get(a, []), dtype=np.float64).reshape(-1, 2))
 
+    def poses(a: str) -> Series:
+        arrived = series(pose_t, pose_p, a)
+        t = sample_times_ns(arrived.t_ns, np.asarray(pose_valid.get(a, []), dtype=np.int64))
+        order = np.argsort(t, kind="stable")
+        return Series(t[order], arrived.values[order])
+
     return FlightData(
         path=rec.path, scenario=scenario, ids=ids, t0_ns=t0,
-        poses={a: series(pose_t, pose_p, a) for a in ids},
+        poses={a: poses(a) for a in ids},
         cmds={a: series(cmd_t, cmd_v, a) for a in ids},
         cmd_meta=cmd_meta,
         yaw={a: _yaw_series(*((state_yaw_t, state_yaw_v) if a in state_yaw_t
@@ -214,6 +223,56 @@ def load_flight(rec: Recording, scenario: Scenario | None = None) -> FlightData:
         uwb_log=uwb_log, pose_sent=pose_sent,
         status_modes=modes, foxglove_logs=fox, invalid_samples=invalid, land_ns=land_ns,
     )
+
+
+#: how far either side of a pose the fastest arrival still sets its sender's clock offset
+OFFSET_WINDOW_NS = 5_000_000_000
+
+
+def sample_times_ns(log_ns: np.ndarray, stamp_ns: np.ndarray,
+                    window_ns: int = OFFSET_WINDOW_NS) -> np.ndarray:
+    """When each of one agent's poses describes, on the recorder's clock: its stamp (the
+    pose's ``t_ns``, when its position sample was sent, on the agent's epoch clock) plus
+    the agent's clock offset, and never later than the pose arrived. The offset is the
+    smallest ``log − stamp`` (the fastest arrival: robust to one-way delay) among the
+    poses that arrived in the same ``window_ns / 2`` of the recorder's clock and the two
+    beside it, so it follows a clock that drifts or is stepped. Stamps that do not run
+    with the recorder's clock (the offset moving by more than
+    :data:`CLOCK_RATE_TOLERANCE` from one such bucket to the next, in the median; in a
+    recording of less than three buckets, their span off that of the arrivals by as
+    much, or 50 ms: not an epoch clock) are not used: the arrivals are returned.
+
+    Why not the arrival: a pose that waited in a backlog (the agent's, the network's, the
+    recorder's) was paired with a neighbour's fresher pose, and the pair's geometry was
+    one that never was. At ``--speed 4`` the recorder's 5-8 ms p99 wait is 20-32 ms of
+    flight, and the smallest margin of 90,000 such pairings is biased low by that jitter
+    (a soak recording: uav1>uav2 −0.0055 m by arrival, +0.0094 m by sample time).
+    Arrays (N,) int64 ns in receive order; the result in the same order.
+    """
+    if len(log_ns) == 0:
+        return log_ns.copy()
+    lag = log_ns - stamp_ns
+    width = max(1, window_ns // 2)
+    b = (log_ns - log_ns.min()) // width
+    n_b = int(b.max()) + 1
+    lo = np.full(n_b, np.iinfo(np.int64).max, dtype=np.int64)
+    np.minimum.at(lo, b, lag)
+    seen = np.flatnonzero(lo != np.iinfo(np.int64).max)
+    if len(seen) >= 3:
+        # a clock's offset barely moves from one bucket to the next but for a step; that
+        # of stamps that are no clock grows by about the buckets' width
+        drift = np.abs(np.diff(lo[seen]).astype(np.float64)) / (np.diff(seen) * width)
+        if float(np.median(drift)) > CLOCK_RATE_TOLERANCE:
+            return log_ns.copy()
+    else:
+        log_span = int(log_ns.max() - log_ns.min())
+        stamp_span = int(stamp_ns.max() - stamp_ns.min())
+        if abs(stamp_span - log_span) > max(CLOCK_RATE_TOLERANCE * log_span, 50_000_000):
+            return log_ns.copy()
+    near = lo.copy()
+    near[1:] = np.minimum(near[1:], lo[:-1])
+    near[:-1] = np.minimum(near[:-1], lo[1:])
+    return np.minimum(stamp_ns + near[b], log_ns)
 
 
 def _yaw_series(t: dict[str, list[int]], v: dict[str, list[float]],

@@ -300,7 +300,8 @@ def _write_turning(path: Path, *, states: bool) -> None:
                 rejected_signing=0, malformed=0, watchdog="ok")), T0 + 20 * ms)
         for k, agent in ((3, "uav4"), (2, "uav3")):
             w.write_sample(keys.agent_key("paper", agent, "pose"), encode(Pose(
-                agent=agent, t_ns=T0 + 40 * ms, seq=0, pos_m=(*sc.agents[k].start_pos_m[:2], 1.0),
+                agent=agent, t_ns=T0 + 40 * ms + 4 - k, seq=0,
+                pos_m=(*sc.agents[k].start_pos_m[:2], 1.0),
                 vel_mps=(0.0, 0.0, 0.0), src_t_ns=T0 + 40 * ms)), T0 + 40 * ms + 4 - k)
         w.write_sample(keys.agent_key("paper", "uav3", "cmd"), encode(VelocityCmd(
             agent="uav3", t_ns=T0 + 40 * ms, seq=0, vel_mps=(0.0, 0.0, 0.0),
@@ -330,3 +331,74 @@ def test_margins_turn_with_the_vehicles_heading_not_a_stale_status(tmp_path: Pat
         assert report.compute_verdict(fd).links_held["uav3>uav4"]
     else:
         assert np.all(m.margins_m.min(axis=1) < 0.0), m.margins_m
+
+
+def test_sample_times_follow_the_fastest_arrivals_of_a_clock_with_an_offset() -> None:
+    """A pose's moment on the recorder's clock: its stamp plus the sender's offset read
+    from the fastest arrivals near it, never after its arrival; a stepped clock is
+    followed; stamps that are not a clock (all 0) leave the arrivals."""
+    rng = np.random.default_rng(3)
+    ms = 1_000_000
+    stamp = T0 + np.arange(3000, dtype=np.int64) * 20 * ms  # 60 s of 50 Hz poses
+    offset = np.where(np.arange(3000) < 1500, -3_000 * ms, 2_000 * ms)  # stepped at 30 s
+    delay = rng.integers(ms // 2, 3 * ms, 3000)
+    delay[200:260] += 400 * ms  # a backlog of 1.2 s
+    arrival = stamp + offset + delay
+    t = report.sample_times_ns(arrival, stamp)
+    assert np.all(t <= arrival)
+    late = np.abs(t - (stamp + offset)) / ms
+    assert late[200:260].max() < 3.0 and late[:1400].max() < 3.0 and late[1600:].max() < 3.0
+    assert np.array_equal(report.sample_times_ns(arrival, np.zeros(3000, np.int64)), arrival)
+    assert len(report.sample_times_ns(arrival[:0], stamp[:0])) == 0
+
+
+def _write_receding(path: Path, *, late_ms: int, out_at: int | None = None) -> None:
+    """uav3 and uav4 of paper, uav4 7.9 m ahead (0.1 m inside uav3's sector radius), both
+    flying −x at 1.5 m/s, a pose each every 20 ms stamped with its sample's moment; uav4's
+    poses 100-150 reach the recorder ``late_ms`` late. With ``out_at`` uav4 stops there
+    and so falls 0.3 m out of the sector in the next 200 ms."""
+    from swarm.messages import Pose, VelocityCmd
+
+    ms = 1_000_000
+    with open(path, "wb") as f:
+        w = RecordingWriter(f, swarm="paper")
+        w.write_sample(keys.agent_key("paper", "uav3", "cmd"), encode(VelocityCmd(
+            agent="uav3", t_ns=T0, seq=0, vel_mps=(-1.5, 0.0, 0.0), yaw_rate_radps=0.0,
+            mode="track", reason="", src_t_ns=T0)), T0)
+        for i in range(1, 300):
+            t = T0 + i * 20 * ms
+            x3 = 9.0 - 1.5 * i * 0.02
+            x4 = x3 + 7.9 if out_at is None or i < out_at else 9.0 - 1.5 * out_at * 0.02 + 7.9
+            late = late_ms * ms if 100 <= i < 150 else 0
+            for agent, x, lag in (("uav3", x3, ms), ("uav4", x4, ms + late)):
+                w.write_sample(keys.agent_key("paper", agent, "pose"), encode(Pose(
+                    agent=agent, t_ns=t, seq=i, pos_m=(x, -0.5, 5.0),
+                    vel_mps=(-1.5, 0.0, 0.0), src_t_ns=t)), t + lag)
+        w.finish()
+
+
+def _uav3_uav4(path: Path) -> float:
+    with open_recording(path) as rec:
+        fd = report.load_flight(rec, load_scenario("paper"))
+    return report.compute_verdict(fd).min_margin_per_edge_m["uav3>uav4"]
+
+
+def test_a_late_pose_is_paired_at_the_moment_it_describes(tmp_path: Path) -> None:
+    """A target's poses that reached the recorder 200 ms late (a backlog) do not break a
+    link that held: paired by arrival, uav3's fresh pose met uav4's 0.3 m old one (−0.2 m);
+    paired by the moments they describe, the margin is the flight's 0.1 m. A target that
+    truly left the sector is still judged broken however its poses arrived."""
+    on_time, late, out = tmp_path / "a.mcap", tmp_path / "b.mcap", tmp_path / "c.mcap"
+    _write_receding(on_time, late_ms=0)
+    _write_receding(late, late_ms=200)
+    _write_receding(out, late_ms=200, out_at=125)
+    assert _uav3_uav4(on_time) == pytest.approx(0.1, abs=1e-6)
+    assert _uav3_uav4(late) == pytest.approx(0.1, abs=1e-6)
+    with open_recording(late) as rec:
+        fd = report.load_flight(rec, load_scenario("paper"))
+    # the same flight paired by arrival, as the report did before
+    fd.poses["uav4"].t_ns[99:149] += 200_000_000
+    order = np.argsort(fd.poses["uav4"].t_ns, kind="stable")
+    fd.poses["uav4"] = report.Series(fd.poses["uav4"].t_ns[order], fd.poses["uav4"].values[order])
+    assert report.compute_verdict(fd).min_margin_per_edge_m["uav3>uav4"] < -0.15
+    assert _uav3_uav4(out) < -2.0
