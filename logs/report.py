@@ -225,7 +225,8 @@ def load_flight(rec: Recording, scenario: Scenario | None = None) -> FlightData:
     )
 
 
-#: how far either side of a pose the fastest arrival still sets its sender's clock offset
+#: the span that sets a pose's clock offset: its arrival's bucket of half of it and the
+#: two beside it, so 2.5-7.5 s either side
 OFFSET_WINDOW_NS = 5_000_000_000
 
 
